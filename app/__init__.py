@@ -1,0 +1,1 @@
+"""StereoTwin service: HTTP API, settings, database schema and job queue."""

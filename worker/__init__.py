@@ -1,0 +1,1 @@
+"""StereoTwin worker: claims jobs from the queue and runs the science layer."""
