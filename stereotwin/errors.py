@@ -76,3 +76,9 @@ class MissingPixelSizeError(ImageError):
     """Neither the file's metadata nor the caller gives a pixel size."""
 
     code = "missing_pixel_size"
+
+
+class CorruptImageError(ImageError):
+    """The file starts like a supported format but its structure cannot be decoded."""
+
+    code = "corrupt_image"

@@ -1,0 +1,1051 @@
+"""Segmentation of low- and high-resolution TEM images into particles (paper §2.1).
+
+The paper segments the particle phase of the low-resolution image "using thresholding
+[Otsu]" and then removes overlapping particles by hand. A service must do the second step
+automatically, say why each particle was rejected and let a person override every decision
+(READING.md item 11). This module does both:
+
+1. optional background flattening, then Gaussian smoothing;
+2. Otsu's threshold (§2.1; the default edge) or an edge-accurate threshold (``edge='local'``);
+3. automatic polarity (bright field: particles darker than the background);
+4. holes filled, connected components (``skimage.measure.label``);
+5. one :class:`ParticleRecord` per component, accepted or rejected with a reason.
+
+Choices where the paper is silent (each one a parameter):
+
+- **Polarity** ``'auto'``: the background is the phase that holds most of the image-border
+  pixels (particles that touch the border are a minority of it on any usable LR image); when
+  the border is ambiguous (40-60 %), the phase holding most pixels of the whole image is the
+  background. ``'dark'`` (bright field) / ``'bright'`` (dark field, HAADF) override it.
+- **Background flattening** ``background_sigma_nm=None`` (off). Otsu's threshold in the paper
+  is global, and the generator's background (film variation and illumination gradient of
+  ~2 %) is far below the particle contrast (~40 %), so the default keeps the paper's
+  operation. For an uneven illumination give a scale larger than the particle spacing:
+  the background is the median of blocks of ~sigma/2 pixels (robust to particles covering
+  less than half of a block, for either polarity, no threshold needed), Gaussian-smoothed
+  with ``sigma``, interpolated back and subtracted (the global median is added back).
+  Independently of this, the local edge and the touching test use their own local
+  background level map (``local_background_nm``).
+- **Connectivity** 8 (``connectivity=2``): two particles meeting diagonally form one
+  component, which is then rejected as an agglomerate rather than accepted as two particles.
+- **Rejection reasons**, first match wins: ``'border'`` (bounding box touches the image edge:
+  the projection is cut), ``'too_small'`` (area below ``min_area_nm2``), ``'agglomerate'``
+  (any of: solidity below ``solidity_min``; two or more distance-transform maxima of depth
+  >= ``max(core_depth_min_px, core_depth_frac * max distance)`` (h-maxima); another component
+  closer than ``neighbour_gap_px``; another component joined to it by pixels that depart
+  from the local background by more than ``touch_k_sigma`` noise sigmas, i.e. particles
+  that touch in the specimen but were split by the threshold; a projected thickness that
+  no single convex particle has, ``thickness_misfit > thickness_misfit_max``: stacked
+  particles add their thicknesses, see :func:`_thickness_misfit`), ``'not_star_shaped'``
+  (a ray from the centre of mass leaves the mask and re-enters it more than
+  ``star_tolerance_px`` further out; the radius function ``eq:rtwod_measured`` is a
+  supremum and would jump there). Every criterion that fires is kept in
+  ``ParticleRecord.flags``. Shape alone cannot see an overlap of 10-60 % of the smaller
+  particle (solidity stays at 0.93-0.98, the distance transform often keeps one maximum);
+  the thickness test is what separates them on mass-thickness images (measured on the
+  synthetic generator: misfit <= 0.09 for every isolated particle, >= 0.27 for every
+  overlapping pair; threshold 0.16). Defaults were chosen on the synthetic generator and
+  are reported with their measured effect in ``docs/segmentation.md``.
+- **Edge** (READING.md item 13): in bright field the thin rim of a particle is faint, so the
+  global Otsu threshold, halfway between particle and background grey levels, puts the
+  outline inside the true edge (measured: -1.8 px in radius, -19 % in area at 0.678 nm/px).
+  ``edge='local'`` grows every Otsu component (hysteresis) into the pixels that depart from
+  the *local* background level by more than ``local_k_sigma`` (default 5) times the
+  background noise; the level is a normalised Gaussian convolution (scale
+  ``local_background_nm``) of pixels well away from the Otsu phase, the noise 1.4826 x MAD of
+  the residual. The level of the edge depends on blur and noise: k = 5 is within 0.6 px of
+  the true edge for doses 300-3000 e/px and blur 0.3-1 nm (docs/segmentation.md). The
+  default stays Otsu, as in the paper.
+- **Polarity symmetry**: a bright-particle image is negated and thresholded in the same
+  "dark particle" orientation, so an inverted image gives the same components.
+
+Overrides never lose the automatic decision: ``auto_accepted`` / ``auto_reason`` stay on each
+record, ``Segmentation.with_overrides`` returns a new object and overriding a particle back to
+its automatic decision restores it exactly.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+import math
+from dataclasses import dataclass, field
+from typing import Any, Mapping
+
+import numpy as np
+from scipy import ndimage as ndi
+from scipy.spatial import ConvexHull, QhullError
+
+from .errors import ConstantImageError, ImageError, NonFiniteImageError, ParameterError
+
+__all__ = [
+    "REASONS",
+    "ParticleRecord",
+    "Segmentation",
+    "segment_lowres",
+    "segment_highres",
+    "overlay_png",
+]
+
+#: automatic rejection reasons, in the order in which they are tested
+REASONS = ("border", "too_small", "agglomerate", "not_star_shaped")
+#: reason of a particle a person excluded
+EXCLUDED_BY_USER = "excluded_by_user"
+
+
+@dataclass(frozen=True)
+class ParticleRecord:
+    """One connected component of the segmented particle phase.
+
+    Attributes
+    ----------
+    id : int
+        Label of the component in ``Segmentation.labels`` (1..N).
+    accepted : bool
+        Current decision (automatic, or a person's override).
+    reason : str or None
+        Why it is rejected: one of :data:`REASONS` or ``'excluded_by_user'``; ``None`` when
+        accepted (automatically or included by a person).
+    auto_accepted, auto_reason : bool, str or None
+        The automatic decision, kept so that overrides are reversible.
+    overridden : bool
+        True when ``accepted`` comes from a person's override that differs from the
+        automatic decision.
+    flags : tuple of str
+        Every automatic criterion that fired (the reason is the first of them).
+    centroid_px : (float, float)
+        Centre of mass ``(row, col)`` of the component's pixels, in pixels.
+    area_px : int
+        Number of pixels.
+    area_nm2 : float
+        ``area_px * pixel_size_nm**2``.
+    equivalent_radius_nm : float
+        Radius of the disc of the same area, ``sqrt(area_nm2 / pi)``.
+    bbox : (int, int, int, int)
+        ``(r0, c0, r1, c1)``, half-open, in pixels.
+    touches_border : bool
+        The bounding box reaches the image edge.
+    solidity : float
+        ``area_px`` over the number of lattice points of the convex hull of the pixel centres
+        (Pick: ``A + B/2 + 1``), at most 1; ~1 for a digitised convex set.
+    n_cores : int
+        Number of maxima of the distance transform of depth >= ``core_depth_px`` (h-maxima).
+    core_depth_px : float
+        The depth ``h`` used for this component, in pixels.
+    max_distance_px : float
+        Largest distance from a pixel of the component to the background (inscribed radius).
+    star_defect_px : float
+        Largest, over rays from the centroid, of (last inside sample - first outside sample):
+        how far a ray leaving the mask re-enters it. 0 for a star-shaped mask; ``inf`` when the
+        centroid lies outside the mask.
+    neighbour_gap_px : float or None
+        ``None`` when no other component lies within ``neighbour_gap_px`` of this one,
+        otherwise that parameter's value (the component has a close neighbour).
+    touching_components : int
+        Number of other components joined to this one by pixels that differ from the local
+        background by more than ``local_k_sigma`` times its noise (particles that touch in
+        the specimen but that the threshold split apart); > 0 makes it an agglomerate.
+    thickness_misfit : float
+        Relative RMS residual of a quadratic fit to the squared projected thickness over the
+        component's interior (``nan`` when not computed): ~0.05 for one convex particle,
+        0.25-0.4 for two stacked (overlapping) ones; see :func:`_thickness_misfit`.
+    mean_intensity : float
+        Mean grey value of the (unsmoothed) image over the component.
+    """
+
+    id: int
+    accepted: bool
+    reason: str | None
+    auto_accepted: bool
+    auto_reason: str | None
+    overridden: bool
+    flags: tuple[str, ...]
+    centroid_px: tuple[float, float]
+    area_px: int
+    area_nm2: float
+    equivalent_radius_nm: float
+    bbox: tuple[int, int, int, int]
+    touches_border: bool
+    solidity: float
+    n_cores: int
+    core_depth_px: float
+    max_distance_px: float
+    star_defect_px: float
+    neighbour_gap_px: float | None
+    touching_components: int
+    thickness_misfit: float
+    mean_intensity: float
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready dict (plain Python numbers, lists for tuples, ``None`` for inf)."""
+        out = {}
+        for f in dataclasses.fields(self):
+            out[f.name] = _jsonable(getattr(self, f.name))
+        return out
+
+
+@dataclass(frozen=True)
+class Segmentation:
+    """Result of :func:`segment_lowres` / :func:`segment_highres`.
+
+    Attributes
+    ----------
+    labels : ndarray, shape (H, W), int32
+        Component labels, 0 = background; ``particles[k].id`` indexes it.
+    particles : list of ParticleRecord
+        One record per component, in label order.
+    pixel_size_nm : float
+        Pixel size in nm.
+    threshold : float
+        Grey-level threshold that defines the edge (Otsu's, or the local one), on the
+        flattened, smoothed image.
+    polarity : {'dark', 'bright'}
+        ``'dark'``: particles darker than the background (bright field).
+    parameters : dict
+        Every parameter used and the derived levels (Otsu threshold, background level and
+        noise, ...), JSON-ready.
+    main_id : int or None
+        For :func:`segment_highres`: the id of the main particle.
+    """
+
+    labels: np.ndarray
+    particles: list[ParticleRecord]
+    pixel_size_nm: float
+    threshold: float
+    polarity: str
+    parameters: dict = field(default_factory=dict)
+    main_id: int | None = None
+
+    @property
+    def accepted_ids(self) -> list[int]:
+        """Ids of the accepted particles, ascending."""
+        return [p.id for p in self.particles if p.accepted]
+
+    @property
+    def rejected_ids(self) -> list[int]:
+        """Ids of the rejected particles, ascending."""
+        return [p.id for p in self.particles if not p.accepted]
+
+    def record(self, particle_id: int) -> ParticleRecord:
+        """The record of one particle; raises ParameterError for an unknown id."""
+        index = self._index()
+        if particle_id not in index:
+            raise ParameterError(f"no particle with id {particle_id!r} in this segmentation")
+        return self.particles[index[particle_id]]
+
+    def _index(self) -> dict[int, int]:
+        return {p.id: k for k, p in enumerate(self.particles)}
+
+    def with_overrides(self, overrides: Mapping[int, bool]) -> "Segmentation":
+        """A copy in which a person's decisions replace the automatic ones.
+
+        Parameters
+        ----------
+        overrides : mapping int -> bool
+            Particle id -> accept (True) or exclude (False). Applied on top of the current
+            decisions. Including a particle sets ``reason=None``; excluding one sets
+            ``reason='excluded_by_user'``. Overriding a particle to its automatic decision
+            restores the automatic record (reason included), so every override is reversible.
+
+        Raises
+        ------
+        ParameterError
+            For an id that is not a particle of this segmentation or a value that is not a bool.
+        """
+        if not isinstance(overrides, Mapping):
+            raise ParameterError("overrides must be a mapping of particle id -> bool")
+        index = self._index()
+        particles = list(self.particles)
+        for pid, accept in overrides.items():
+            if isinstance(pid, (bool, np.bool_)) or not isinstance(pid, (int, np.integer)):
+                raise ParameterError(f"particle id must be an int, got {pid!r}")
+            if int(pid) not in index:
+                raise ParameterError(
+                    f"no particle with id {int(pid)} in this segmentation "
+                    f"(ids are 1..{len(self.particles)})"
+                )
+            if not isinstance(accept, (bool, np.bool_)):
+                raise ParameterError(f"override of particle {int(pid)} must be True or False")
+            k = index[int(pid)]
+            rec = particles[k]
+            accept = bool(accept)
+            if accept == rec.auto_accepted:
+                new = dataclasses.replace(
+                    rec, accepted=rec.auto_accepted, reason=rec.auto_reason, overridden=False
+                )
+            else:
+                new = dataclasses.replace(
+                    rec,
+                    accepted=accept,
+                    reason=None if accept else EXCLUDED_BY_USER,
+                    overridden=True,
+                )
+            particles[k] = new
+        return dataclasses.replace(self, particles=particles)
+
+    def without_overrides(self) -> "Segmentation":
+        """A copy with every automatic decision restored."""
+        return self.with_overrides({p.id: p.auto_accepted for p in self.particles})
+
+    def accepted_mask(self) -> np.ndarray:
+        """Boolean (H, W) mask of the accepted particles."""
+        lut = np.zeros(len(self.particles) + 1, dtype=bool)
+        for p in self.particles:
+            lut[p.id] = p.accepted
+        return lut[self.labels]
+
+    def to_records(self) -> list[dict[str, Any]]:
+        """JSON-ready list of the particle records (one dict each)."""
+        return [p.to_dict() for p in self.particles]
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def _jsonable(v):
+    if isinstance(v, (bool, np.bool_)):
+        return bool(v)
+    if isinstance(v, (int, np.integer)):
+        return int(v)
+    if isinstance(v, (float, np.floating)):
+        v = float(v)
+        return v if math.isfinite(v) else None
+    if isinstance(v, (tuple, list, np.ndarray)):
+        return [_jsonable(x) for x in v]
+    if isinstance(v, dict):
+        return {str(k): _jsonable(x) for k, x in v.items()}
+    return v
+
+
+def _positive(name, value, *, allow_zero=False, allow_none=False):
+    if value is None and allow_none:
+        return None
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise ParameterError(f"{name} must be a number, got {value!r}")
+    value = float(value)
+    if not math.isfinite(value) or value < 0 or (value == 0 and not allow_zero):
+        bound = ">= 0" if allow_zero else "> 0"
+        raise ParameterError(f"{name} must be finite and {bound}, got {value!r}")
+    return value
+
+
+def _check_image(image) -> np.ndarray:
+    a = np.asarray(image)
+    if a.ndim != 2:
+        raise ImageError(f"image must be 2-D (H, W), got shape {a.shape}")
+    if a.shape[0] < 3 or a.shape[1] < 3:
+        raise ImageError(f"image of shape {a.shape} is too small to segment")
+    if not (np.issubdtype(a.dtype, np.number) or a.dtype == bool) or np.iscomplexobj(a):
+        raise ImageError(f"image must be real-valued, got dtype {a.dtype}")
+    a = a.astype(np.float32, copy=False)
+    if not np.isfinite(a).all():
+        raise NonFiniteImageError("image has NaN or infinite pixels")
+    if float(a.max()) == float(a.min()):
+        raise ConstantImageError("all pixels have the same value: nothing to segment")
+    return a
+
+
+def _otsu(values: np.ndarray) -> float:
+    """Otsu's threshold (Otsu 1979, paper §2.1) of a set of grey values (256 bins)."""
+    from skimage.filters import threshold_otsu
+
+    return float(threshold_otsu(values, nbins=256))
+
+
+def _border_pixels(a: np.ndarray) -> np.ndarray:
+    return np.concatenate([a[0, :], a[-1, :], a[1:-1, 0], a[1:-1, -1]])
+
+
+def _flatten_background(img: np.ndarray, sigma_px: float) -> tuple[np.ndarray, dict]:
+    """Subtract a smooth background: median of blocks, Gaussian-smoothed, upsampled.
+
+    The image is cut into blocks of ``~sigma_px / 2`` pixels; the median of each block is
+    the background wherever particles cover less than half of it (either polarity, no
+    threshold needed), then smoothed with a Gaussian of ``sigma_px`` and interpolated back.
+    The global median of the background is added back, so grey levels keep their scale.
+    """
+    h, w = img.shape
+    block = int(max(2, min(sigma_px / 2.0, h / 4.0, w / 4.0)))
+    hb, wb = -(-h // block), -(-w // block)
+    padded = np.pad(img, ((0, hb * block - h), (0, wb * block - w)), mode="edge")
+    med = np.median(padded.reshape(hb, block, wb, block).transpose(0, 2, 1, 3)
+                    .reshape(hb, wb, block * block), axis=2)
+    med = ndi.gaussian_filter(med, sigma_px / block, mode="nearest")
+    bg = ndi.zoom(med, block, order=1, mode="nearest", grid_mode=True)[:h, :w]
+    out = (img - bg + float(np.median(med))).astype(np.float32)
+    return out, {"background_block_px": block}
+
+
+def _decide_polarity(img: np.ndarray, t: float) -> tuple[str, dict]:
+    """'dark' if the background (majority of border pixels, else of all pixels) is above t."""
+    border = _border_pixels(img)
+    frac_border_above = float(np.mean(border > t))
+    if abs(frac_border_above - 0.5) >= 0.1:
+        pol = "dark" if frac_border_above > 0.5 else "bright"
+        how = "border"
+    else:
+        frac_all_above = float(np.mean(img > t))
+        pol = "dark" if frac_all_above > 0.5 else "bright"
+        how = "all_pixels"
+    return pol, {"polarity_from": how, "border_fraction_above_threshold": frac_border_above}
+
+
+def _background_model(sm: np.ndarray, fg_otsu: np.ndarray, sigma_px: float, *,
+                      margin_px: int) -> tuple[np.ndarray, float, dict]:
+    """Local background level map and its noise, from pixels away from the Otsu phase.
+
+    The level is a normalised Gaussian convolution (scale ``sigma_px``) of the pixels farther
+    than ``margin_px`` from the Otsu particle phase, computed on a block-averaged image; the
+    noise is 1.4826 x the median absolute deviation of (image - level) over those pixels.
+
+    Returns
+    -------
+    level : (H, W) float32
+    noise : float
+    info : dict
+    """
+    h, w = sm.shape
+    block = max(1, min(int(sigma_px // 4), 64))
+    fgb = fg_otsu
+    if block > 1:
+        hb, wb = -(-h // block), -(-w // block)
+        pad = ((0, hb * block - h), (0, wb * block - w))
+    # exclusion zone around the particle phase
+    far = ~ndi.binary_dilation(fgb, iterations=int(margin_px))
+    if far.sum() < 100:
+        far = ~fgb
+    if block > 1:
+        v = np.pad(np.where(far, sm, 0.0).astype(np.float64), pad)
+        m = np.pad(far.astype(np.float64), pad)
+        vs = v.reshape(hb, block, wb, block).sum(axis=(1, 3))
+        ms = m.reshape(hb, block, wb, block).sum(axis=(1, 3))
+    else:
+        vs = np.where(far, sm, 0.0).astype(np.float64)
+        ms = far.astype(np.float64)
+    s = sigma_px / block
+    num = ndi.gaussian_filter(vs, s, mode="reflect")
+    den = ndi.gaussian_filter(ms, s, mode="reflect")
+    fill = float(vs.sum() / max(ms.sum(), 1.0))
+    small = np.where(den > 1e-6, num / np.maximum(den, 1e-6), fill)
+    if block > 1:
+        level = ndi.zoom(small, block, order=1, mode="nearest", grid_mode=True)[:h, :w]
+    else:
+        level = small
+    level = level.astype(np.float32)
+    step = max(1, int(round(math.sqrt(sm.size / 1e6))))  # ~1e6 samples are plenty
+    res = (sm - level)[::step, ::step][far[::step, ::step]]
+    med = float(np.median(res))
+    noise = 1.4826 * float(np.median(np.abs(res - med)))
+    if noise <= 0:  # noise-free image: any departure from the background counts
+        noise = 1e-6 * max(float(np.abs(sm).max()), 1.0)
+    return level, noise, {"background_level": float(np.median(level)),
+                          "background_noise": noise, "background_block_px": block}
+
+
+def _fill_holes(fg: np.ndarray, connectivity: int) -> np.ndarray:
+    """Fill holes: background components (dual connectivity) that do not reach the border."""
+    from skimage.measure import label as sklabel
+
+    bl = sklabel(~fg, connectivity=3 - connectivity, background=0)
+    outside = np.zeros(int(bl.max()) + 1, dtype=bool)
+    outside[np.unique(_border_pixels(bl))] = True
+    outside[0] = True  # label 0 is the foreground itself
+    return fg | ~outside[bl]
+
+
+def _convex_lattice_count(m: np.ndarray) -> float:
+    """Lattice points of the convex hull of a mask's pixel centres, ~ A + P/2 + 1 (Pick).
+
+    The hull of the pixel centres is the hull of the first and last pixel of every row.
+    """
+    rows = np.flatnonzero(m.any(axis=1))
+    sub = m[rows]
+    first = np.argmax(sub, axis=1)
+    last = sub.shape[1] - 1 - np.argmax(sub[:, ::-1], axis=1)
+    pts = np.concatenate([np.column_stack([rows, first]), np.column_stack([rows, last])])
+    pts = np.unique(pts, axis=0).astype(np.float64)
+    if len(pts) < 3:
+        return float(m.sum())
+    try:
+        hull = ConvexHull(pts)
+    except (QhullError, ValueError):
+        return float(m.sum())  # collinear (a line of pixels): the hull is the pixels
+    # in 2-D, hull.volume is the area and hull.area the perimeter
+    return float(hull.volume + hull.area / 2.0 + 1.0)
+
+
+def _h_maxima_count(dist: np.ndarray, h: float) -> int:
+    """Number of maxima of ``dist`` with dynamic (depth) >= h.
+
+    The h-maxima transform: ``rec`` = morphological reconstruction by dilation of
+    ``dist - h`` under ``dist``; every dome of depth >= h becomes one flat regional maximum
+    of ``rec``, so the count is the number of regional maxima (8-connected plateaus) of
+    ``rec``. (Labelling ``skimage.morphology.h_maxima`` instead would count two equal peaks
+    of one dome that are not adjacent, common on distance transforms, as two cores.)
+    """
+    from skimage.measure import label as sklabel
+    from skimage.morphology import local_maxima, reconstruction
+
+    if float(dist.max()) <= h:
+        return 1
+    # one 8-connected plateau of local maxima: one core, no reconstruction needed
+    peaks = (dist == ndi.maximum_filter(dist, size=3, mode="constant")) & (dist > 0)
+    if int(sklabel(peaks, connectivity=2).max()) <= 1:
+        return 1
+    rec = reconstruction(dist - h, dist, method="dilation")
+    lm = local_maxima(rec, connectivity=2, allow_borders=True) & (dist > h)
+    return max(1, int(sklabel(lm, connectivity=2).max()))
+
+
+def _thickness_misfit(mask, dist, work, bg, model, min_depth_px=2.0) -> float:
+    """How far a component's projected thickness is from that of one convex particle.
+
+    For an ellipsoid the squared projected thickness is a quadratic function of the image
+    position, ``t^2 = t0^2 (1 - q(x))`` with ``q`` a positive quadratic form, and smooth
+    convex particles are close to it; two particles on top of each other add their
+    thicknesses, which no single quadratic matches. The thickness is estimated from the
+    (smoothed, particle-dark) image and the local background level: Beer-Lambert
+    ``t ~ -ln(I / I_bg)`` (bright field) or linear ``t ~ (I_bg - I) / |I_bg|`` (the
+    orientation-corrected grey values, e.g. for dark field). The fit uses the pixels at
+    least ``min_depth_px`` inside (the blurred rim is excluded) and returns
+    RMS(residual) / mean(t^2); ``nan`` if fewer than 12 such pixels.
+    """
+    inner = mask & (dist >= min_depth_px + 1.0)  # dist is measured on the padded crop
+    if int(inner.sum()) < 12:
+        return math.nan
+    w = work[inner].astype(np.float64)
+    b = bg[inner].astype(np.float64)
+    if model == "beer_lambert":
+        a = -np.log(np.clip(w / b, 1e-6, None))
+    else:
+        a = (b - w) / np.abs(b)
+    y = a * a
+    my = float(y.mean())
+    if not my > 0:
+        return math.nan
+    rr, cc = np.nonzero(inner)
+    rr = rr - rr.mean()
+    cc = cc - cc.mean()
+    x = np.column_stack([np.ones_like(rr, dtype=np.float64), rr, cc, rr * rr, rr * cc, cc * cc])
+    try:
+        coef = np.linalg.solve(x.T @ x, x.T @ y)
+    except np.linalg.LinAlgError:
+        coef, *_ = np.linalg.lstsq(x, y, rcond=None)
+    return float(np.sqrt(np.mean((x @ coef - y) ** 2)) / my)
+
+
+def _star_defect(mask: np.ndarray, centre: np.ndarray, n_rays: int, step_px: float) -> float:
+    """Largest re-entry distance of rays from ``centre`` (crop coordinates), vectorised.
+
+    Samples each ray at ``s = 0, step, 2 step, ...`` with the paper's nearest-pixel lookup
+    (``eq:rtwod_measured``) and returns max over rays of (last inside s - first outside s), or
+    0 when every ray leaves the mask once; inf when the centre's pixel is outside the mask.
+    """
+    h, w = mask.shape
+    ci, cj = int(np.rint(centre[0])), int(np.rint(centre[1]))
+    if not (0 <= ci < h and 0 <= cj < w) or not mask[ci, cj]:
+        return math.inf
+    corners = np.array([[0, 0], [0, w - 1], [h - 1, 0], [h - 1, w - 1]], dtype=float)
+    rmax = float(np.sqrt(((corners - centre) ** 2).sum(1)).max()) + 1.0
+    s = np.arange(0.0, rmax + step_px, step_px)
+    phi = 2.0 * np.pi * np.arange(n_rays) / n_rays
+    rows = np.rint(centre[0] + np.sin(phi)[:, None] * s[None, :]).astype(np.intp)
+    cols = np.rint(centre[1] + np.cos(phi)[:, None] * s[None, :]).astype(np.intp)
+    inside = (rows >= 0) & (rows < h) & (cols >= 0) & (cols < w)
+    vals = np.zeros(rows.shape, dtype=bool)
+    vals[inside] = mask[rows[inside], cols[inside]]
+    ns = s.size
+    last_in = ns - 1 - np.argmax(vals[:, ::-1], axis=1)
+    first_out = np.argmax(~vals, axis=1)  # exists: the ray ends outside the crop
+    excess = np.maximum(last_in - first_out + 1, 0) * step_px
+    return float(excess.max())
+
+
+# --------------------------------------------------------------------------- core
+
+
+def _segment(
+    image,
+    pixel_size_nm,
+    *,
+    smoothing_sigma_px,
+    background_sigma_nm,
+    polarity,
+    min_area_nm2,
+    solidity_min,
+    core_depth_frac,
+    core_depth_min_px,
+    star_tolerance_px,
+    star_rays,
+    neighbour_gap_px,
+    edge,
+    local_k_sigma,
+    touch_k_sigma,
+    local_background_nm,
+    thickness_model,
+    thickness_misfit_max,
+    connectivity,
+    fill_holes,
+) -> Segmentation:
+    img = _check_image(image)
+    pixel_size_nm = _positive("pixel_size_nm", pixel_size_nm)
+    smoothing_sigma_px = _positive("smoothing_sigma_px", smoothing_sigma_px, allow_zero=True)
+    background_sigma_nm = _positive("background_sigma_nm", background_sigma_nm, allow_none=True)
+    min_area_nm2 = _positive("min_area_nm2", min_area_nm2, allow_zero=True)
+    solidity_min = _positive("solidity_min", solidity_min, allow_zero=True)
+    if solidity_min > 1:
+        raise ParameterError(f"solidity_min must be in [0, 1], got {solidity_min}")
+    core_depth_frac = _positive("core_depth_frac", core_depth_frac, allow_zero=True)
+    if core_depth_frac >= 1:
+        raise ParameterError(f"core_depth_frac must be in [0, 1), got {core_depth_frac}")
+    core_depth_min_px = _positive("core_depth_min_px", core_depth_min_px)
+    star_tolerance_px = _positive("star_tolerance_px", star_tolerance_px, allow_zero=True)
+    if isinstance(star_rays, bool) or not isinstance(star_rays, (int, np.integer)) or star_rays < 8:
+        raise ParameterError(f"star_rays must be an int >= 8, got {star_rays!r}")
+    neighbour_gap_px = _positive("neighbour_gap_px", neighbour_gap_px, allow_zero=True)
+    local_k_sigma = _positive("local_k_sigma", local_k_sigma)
+    local_background_nm = _positive("local_background_nm", local_background_nm)
+    touch_k_sigma = _positive("touch_k_sigma", touch_k_sigma, allow_zero=True)
+    if thickness_model not in ("auto", "beer_lambert", "linear", None):
+        raise ParameterError(
+            f"thickness_model must be 'auto', 'beer_lambert', 'linear' or None, got {thickness_model!r}"
+        )
+    thickness_misfit_max = _positive("thickness_misfit_max", thickness_misfit_max, allow_none=True)
+    if polarity not in ("auto", "dark", "bright"):
+        raise ParameterError(f"polarity must be 'auto', 'dark' or 'bright', got {polarity!r}")
+    if edge not in ("otsu", "local"):
+        raise ParameterError(f"edge must be 'otsu' or 'local', got {edge!r}")
+    if connectivity not in (1, 2):
+        raise ParameterError(f"connectivity must be 1 (4-neighbours) or 2 (8-neighbours), got {connectivity!r}")
+
+    params: dict[str, Any] = dict(
+        smoothing_sigma_px=smoothing_sigma_px,
+        background_sigma_nm=background_sigma_nm,
+        polarity_requested=polarity,
+        min_area_nm2=min_area_nm2,
+        solidity_min=solidity_min,
+        core_depth_frac=core_depth_frac,
+        core_depth_min_px=core_depth_min_px,
+        star_tolerance_px=star_tolerance_px,
+        star_rays=int(star_rays),
+        neighbour_gap_px=neighbour_gap_px,
+        edge=edge,
+        local_k_sigma=local_k_sigma,
+        local_background_nm=local_background_nm,
+        touch_k_sigma=touch_k_sigma,
+        thickness_model=thickness_model,
+        thickness_misfit_max=thickness_misfit_max,
+        connectivity=connectivity,
+        fill_holes=bool(fill_holes),
+    )
+
+    from skimage.measure import label as sklabel
+
+    work = img
+    if background_sigma_nm is not None:
+        work, info = _flatten_background(work, background_sigma_nm / pixel_size_nm)
+        params["flatten_block_px"] = info["background_block_px"]
+    if smoothing_sigma_px > 0:
+        work = ndi.gaussian_filter(work, smoothing_sigma_px, mode="nearest")
+    t_otsu = _otsu(work)
+    params["otsu_threshold"] = t_otsu
+    if polarity == "auto":
+        pol, info = _decide_polarity(work, t_otsu)
+        params.update(info)
+    else:
+        pol = polarity
+    params["polarity"] = pol
+    # work in "dark particle" orientation: a bright-particle image is negated and its Otsu
+    # threshold recomputed there, so an inverted image gives the same segmentation
+    sign = 1.0 if pol == "dark" else -1.0
+    if sign < 0:
+        work = -work
+        t_otsu = _otsu(work)
+        params["otsu_threshold"] = -t_otsu
+    fg_otsu = work < t_otsu
+    # local background level and noise; the lenient mask is everything that differs from
+    # the local background by more than local_k_sigma * noise (towards the particle side)
+    bg_map, noise, info = _background_model(
+        work, fg_otsu, local_background_nm / pixel_size_nm,
+        margin_px=max(3, int(math.ceil(3 * smoothing_sigma_px)) + 2),
+    )
+    info["background_level"] *= sign  # in the image's own grey values
+    params.update(info)
+    resid = work - bg_map
+    lab_len = None
+    if touch_k_sigma > 0:
+        lenient = resid < -touch_k_sigma * noise
+        lenient |= fg_otsu  # never stricter than Otsu (very noisy images)
+        lab_len = sklabel(lenient, connectivity=connectivity)
+        del lenient
+    if edge == "local":
+        # hysteresis: the components of the local-threshold mask that contain an Otsu pixel
+        low = (resid < -local_k_sigma * noise) | fg_otsu
+        lab_low = sklabel(low, connectivity=connectivity)
+        keep = np.zeros(int(lab_low.max()) + 1, dtype=bool)
+        keep[lab_low[fg_otsu]] = True
+        keep[0] = False
+        fg = keep[lab_low]
+        del lab_low, low
+        threshold = sign * float(np.mean(bg_map) - local_k_sigma * noise)
+    else:
+        fg = fg_otsu
+        threshold = sign * t_otsu
+    if fill_holes:
+        fg = _fill_holes(fg, connectivity)
+
+    labels = sklabel(fg, connectivity=connectivity).astype(np.int32, copy=False)
+    n = int(labels.max())
+    # components that share one lenient component touch at the background-noise level
+    if n and lab_len is not None:
+        lf, ll = labels.ravel(), lab_len.ravel()
+        sel = np.flatnonzero((lf > 0) & (ll > 0))
+        len_of = np.zeros(n + 1, dtype=np.int64)
+        len_of[lf[sel]] = ll[sel]  # any pixel: a component lies in one lenient component
+        len_of = len_of[1:]
+        per_len = np.bincount(len_of, minlength=int(lab_len.max()) + 1)
+        n_touch = per_len[len_of] - 1
+        n_touch[len_of == 0] = 0
+    else:
+        n_touch = np.zeros(n, dtype=np.int64)
+    if thickness_model == "auto":
+        thickness_model = "beer_lambert" if (pol == "dark" and float(bg_map.min()) > 0) else "linear"
+    params["thickness_model_used"] = thickness_model
+    particles = _measure(
+        labels, img, pixel_size_nm, params, n_touch=n_touch, work=work, bg_map=bg_map,
+        thickness_model=thickness_model, thickness_misfit_max=thickness_misfit_max, min_area_nm2=min_area_nm2,
+        solidity_min=solidity_min, core_depth_frac=core_depth_frac,
+        core_depth_min_px=core_depth_min_px, star_tolerance_px=star_tolerance_px,
+        star_rays=int(star_rays), neighbour_gap_px=neighbour_gap_px,
+    )
+    return Segmentation(
+        labels=labels,
+        particles=particles,
+        pixel_size_nm=pixel_size_nm,
+        threshold=float(threshold),
+        polarity=pol,
+        parameters=_jsonable(params),
+    )
+
+
+def _measure(labels, img, pixel_size_nm, params, *, n_touch, work, bg_map, thickness_model,
+             thickness_misfit_max, min_area_nm2, solidity_min,
+             core_depth_frac, core_depth_min_px, star_tolerance_px, star_rays,
+             neighbour_gap_px) -> list[ParticleRecord]:
+    """Per-component measures on bounding-box crops (scipy.ndimage.find_objects)."""
+    h, w = labels.shape
+    slices = ndi.find_objects(labels)
+    gap = int(math.ceil(neighbour_gap_px))
+    if gap > 0:
+        yy, xx = np.mgrid[-gap:gap + 1, -gap:gap + 1]
+        gap_struct = (yy ** 2 + xx ** 2) <= neighbour_gap_px ** 2
+    records = []
+    for k, sl in enumerate(slices):
+        pid = k + 1
+        if sl is None:
+            continue
+        r0, r1 = sl[0].start, sl[0].stop
+        c0, c1 = sl[1].start, sl[1].stop
+        # crop padded by 1 px of background (distance transform, star rays, boundary)
+        pr0, pc0 = max(r0 - 1 - gap, 0), max(c0 - 1 - gap, 0)
+        pr1, pc1 = min(r1 + 1 + gap, h), min(c1 + 1 + gap, w)
+        lab = labels[pr0:pr1, pc0:pc1]
+        m = lab == pid
+        mp = np.pad(m, 1)
+        rr, cc = np.nonzero(m)
+        area = int(rr.size)
+        cen_local = np.array([rr.mean(), cc.mean()])
+        centroid = (float(cen_local[0] + pr0), float(cen_local[1] + pc0))
+        touches = r0 == 0 or c0 == 0 or r1 == h or c1 == w
+        mean_int = float(img[pr0:pr1, pc0:pc1][m].mean())
+        # solidity: hull of boundary pixel centres
+        solidity = min(1.0, area / _convex_lattice_count(m)) if area > 2 else 1.0
+        # distance transform maxima (cores)
+        dist = ndi.distance_transform_edt(mp)
+        dmax = float(dist.max())
+        hdepth = max(core_depth_min_px, core_depth_frac * dmax)
+        n_cores = _h_maxima_count(dist, hdepth)
+        star = _star_defect(mp, cen_local + 1.0, star_rays, 0.5)
+        misfit = math.nan
+        if thickness_model is not None:
+            misfit = _thickness_misfit(
+                m, dist[1:-1, 1:-1], work[pr0:pr1, pc0:pc1], bg_map[pr0:pr1, pc0:pc1],
+                thickness_model,
+            )
+        near = None
+        if gap > 0:
+            ring = ndi.binary_dilation(m, structure=gap_struct)
+            others = lab[ring]
+            if np.any((others != 0) & (others != pid)):
+                near = float(neighbour_gap_px)
+        flags = []
+        if touches:
+            flags.append("border")
+        if area * pixel_size_nm ** 2 < min_area_nm2:
+            flags.append("too_small")
+        touching = int(n_touch[k])
+        stacked = thickness_misfit_max is not None and misfit > thickness_misfit_max
+        if solidity < solidity_min or n_cores >= 2 or near is not None or touching > 0 or stacked:
+            flags.append("agglomerate")
+        if star > star_tolerance_px:
+            flags.append("not_star_shaped")
+        reason = flags[0] if flags else None
+        area_nm2 = area * pixel_size_nm ** 2
+        records.append(ParticleRecord(
+            id=pid, accepted=reason is None, reason=reason,
+            auto_accepted=reason is None, auto_reason=reason, overridden=False,
+            flags=tuple(flags), centroid_px=centroid, area_px=area, area_nm2=float(area_nm2),
+            equivalent_radius_nm=float(math.sqrt(area_nm2 / math.pi)),
+            bbox=(int(r0), int(c0), int(r1), int(c1)), touches_border=bool(touches),
+            solidity=float(solidity), n_cores=int(n_cores), core_depth_px=float(hdepth),
+            max_distance_px=dmax, star_defect_px=float(star), neighbour_gap_px=near,
+            touching_components=touching, thickness_misfit=float(misfit),
+            mean_intensity=mean_int,
+        ))
+    return records
+
+
+def segment_lowres(
+    image,
+    pixel_size_nm: float,
+    *,
+    smoothing_sigma_px: float = 1.0,
+    background_sigma_nm: float | None = None,
+    polarity: str = "auto",
+    min_area_nm2: float = 20.0,
+    solidity_min: float = 0.90,
+    core_depth_frac: float = 0.0,
+    core_depth_min_px: float = 0.75,
+    star_tolerance_px: float = 1.5,
+    star_rays: int = 256,
+    neighbour_gap_px: float = 2.0,
+    edge: str = "otsu",
+    local_k_sigma: float = 5.0,
+    touch_k_sigma: float = 3.0,
+    local_background_nm: float = 50.0,
+    thickness_model: str | None = "auto",
+    thickness_misfit_max: float | None = 0.16,
+    connectivity: int = 2,
+    fill_holes: bool = True,
+) -> Segmentation:
+    """Segment a low-resolution TEM image into particles, each accepted or rejected (§2.1).
+
+    Parameters
+    ----------
+    image : array_like, shape (H, W), real
+        Grey values (any real dtype; converted to float32).
+    pixel_size_nm : float
+        Pixel size in nm (paper: 0.678 nm).
+    smoothing_sigma_px : float
+        Gaussian smoothing before thresholding, in pixels (0 = none).
+    background_sigma_nm : float or None
+        Scale of the background flattening in nm; ``None`` = off (paper: global Otsu).
+    polarity : {'auto', 'dark', 'bright'}
+        ``'dark'``: particles darker than the background (bright field).
+    min_area_nm2 : float
+        Components smaller than this are rejected as ``'too_small'``.
+    solidity_min : float in [0, 1]
+        Components of lower solidity are rejected as ``'agglomerate'``.
+    core_depth_frac, core_depth_min_px : float
+        Depth ``h = max(core_depth_min_px, core_depth_frac * max distance)`` of the
+        distance-transform maxima that count as cores; two or more cores = agglomerate.
+    star_tolerance_px : float
+        A ray from the centroid may re-enter the mask at most this far (px) beyond where it
+        first left it; beyond, the component is ``'not_star_shaped'``.
+    star_rays : int
+        Number of rays of the star-shape check.
+    neighbour_gap_px : float
+        A component with another one closer than this (px) is an agglomerate (0 = off).
+    edge : {'otsu', 'local'}
+        ``'otsu'`` (paper, default) or the edge-accurate local threshold (see module doc).
+    local_k_sigma : float
+        ``edge='local'``: the edge is where the image departs from the local background
+        by ``local_k_sigma`` times the background noise (of the smoothed image).
+    touch_k_sigma : float
+        Components joined by pixels that depart from the local background by more than
+        ``touch_k_sigma`` times its noise touch (``touching_components``; 0 = off).
+    local_background_nm : float
+        Scale (Gaussian sigma, nm) of the local background level map.
+    thickness_model : {'auto', 'beer_lambert', 'linear', None}
+        How the projected thickness is read from the grey values for the stacking test
+        (``'auto'``: Beer-Lambert for dark particles on a positive background, else linear;
+        None: no stacking test).
+    thickness_misfit_max : float or None
+        Components whose ``thickness_misfit`` exceeds this are agglomerates (stacked
+        particles); None disables the test.
+    connectivity : {1, 2}
+        Pixel connectivity of the components (2 = 8-neighbours).
+    fill_holes : bool
+        Fill holes of the particle phase.
+
+    Returns
+    -------
+    Segmentation
+
+    Raises
+    ------
+    ParameterError
+        For an invalid parameter.
+    ImageError
+        For an unusable image (not 2-D, non-finite, constant).
+    """
+    return _segment(
+        image, pixel_size_nm, smoothing_sigma_px=smoothing_sigma_px,
+        background_sigma_nm=background_sigma_nm, polarity=polarity, min_area_nm2=min_area_nm2,
+        solidity_min=solidity_min, core_depth_frac=core_depth_frac,
+        core_depth_min_px=core_depth_min_px, star_tolerance_px=star_tolerance_px,
+        star_rays=star_rays, neighbour_gap_px=neighbour_gap_px, edge=edge,
+        local_k_sigma=local_k_sigma, touch_k_sigma=touch_k_sigma,
+        local_background_nm=local_background_nm, thickness_model=thickness_model,
+        thickness_misfit_max=thickness_misfit_max, connectivity=connectivity,
+        fill_holes=fill_holes,
+    )
+
+
+def segment_highres(
+    image,
+    pixel_size_nm: float,
+    *,
+    smoothing_sigma_px: float = 2.0,
+    background_sigma_nm: float | None = None,
+    polarity: str = "auto",
+    min_area_nm2: float = 20.0,
+    edge: str = "otsu",
+    local_k_sigma: float = 5.0,
+    local_background_nm: float = 5.0,
+    select: str = "largest",
+    connectivity: int = 2,
+) -> tuple[np.ndarray, Segmentation]:
+    """Segment the main particle of a high-resolution TEM image (§2.1, for §2.4).
+
+    The image is segmented as by :func:`segment_lowres` (every component classified; the
+    agglomerate tests are kept as information), and the main particle is the largest
+    component not touching the border (``select='largest'``) or the one whose centroid is
+    nearest the image centre (``select='central'``). The main particle is not required to be
+    star-shaped or convex: the outline analysis needs only its outline.
+
+    Parameters
+    ----------
+    image : array_like, shape (H, W)
+        Grey values.
+    pixel_size_nm : float
+        Pixel size in nm (paper: 0.102 nm).
+    smoothing_sigma_px : float
+        Gaussian smoothing in pixels (default 2: lattice fringes and shot noise at 0.1 nm).
+    background_sigma_nm, polarity, min_area_nm2, edge, local_k_sigma, local_background_nm, connectivity
+        As in :func:`segment_lowres`.
+    select : {'largest', 'central'}
+        How the main particle is chosen among components not touching the border that are
+        at least ``min_area_nm2`` large.
+
+    Returns
+    -------
+    mask : ndarray, shape (H, W), bool
+        The main particle.
+    segmentation : Segmentation
+        All components; ``main_id`` is the main particle's id.
+
+    Raises
+    ------
+    ParameterError
+        Invalid parameter.
+    ImageError
+        No component qualifies as the main particle, or an unusable image.
+    """
+    if select not in ("largest", "central"):
+        raise ParameterError(f"select must be 'largest' or 'central', got {select!r}")
+    seg = _segment(
+        image, pixel_size_nm, smoothing_sigma_px=smoothing_sigma_px,
+        background_sigma_nm=background_sigma_nm, polarity=polarity, min_area_nm2=min_area_nm2,
+        solidity_min=0.0, core_depth_frac=0.2, core_depth_min_px=2.0, star_tolerance_px=1.5,
+        star_rays=256, neighbour_gap_px=0.0, edge=edge, local_k_sigma=local_k_sigma,
+        touch_k_sigma=0.0, local_background_nm=local_background_nm,
+        thickness_model=None, thickness_misfit_max=None,
+        connectivity=connectivity, fill_holes=True,
+    )
+    cands = [p for p in seg.particles if not p.touches_border and "too_small" not in p.flags]
+    if not cands:
+        raise ImageError(
+            "no particle found that is inside the image and at least "
+            f"{min_area_nm2} nm^2 large: check the polarity and the pixel size"
+        )
+    if select == "largest":
+        main = max(cands, key=lambda p: p.area_px)
+    else:
+        cy, cx = (seg.labels.shape[0] - 1) / 2.0, (seg.labels.shape[1] - 1) / 2.0
+        main = min(cands, key=lambda p: (p.centroid_px[0] - cy) ** 2 + (p.centroid_px[1] - cx) ** 2)
+    params = dict(seg.parameters, select=select, main_id=main.id)
+    seg = dataclasses.replace(seg, main_id=main.id, parameters=params)
+    return seg.labels == main.id, seg
+
+
+# --------------------------------------------------------------------------- review image
+
+_GREEN = (40, 220, 60)
+_ORANGE = (255, 150, 0)
+_RED = (235, 40, 40)
+
+
+def overlay_png(image, segmentation: Segmentation, *, max_side: int = 2048) -> bytes:
+    """Review PNG: the image in grey, accepted outlines green, rejected red (border: orange).
+
+    Parameters
+    ----------
+    image : array_like, shape (H, W)
+        The segmented image (shown between its 0.5 and 99.5 percentiles).
+    segmentation : Segmentation
+        Its segmentation (labels of the same shape).
+    max_side : int
+        The PNG is block-reduced by an integer factor so that its longer side is at most this.
+
+    Returns
+    -------
+    bytes
+        PNG file contents (RGB). Particle ids are written beside each centroid when the
+        particle is at least 12 display pixels wide.
+    """
+    from PIL import Image, ImageDraw
+
+    img = _check_image(image)
+    labels = segmentation.labels
+    if labels.shape != img.shape:
+        raise ParameterError(f"image shape {img.shape} differs from the labels' {labels.shape}")
+    if isinstance(max_side, bool) or not isinstance(max_side, (int, np.integer)) or max_side < 16:
+        raise ParameterError(f"max_side must be an int >= 16, got {max_side!r}")
+    h, w = img.shape
+    f = max(1, -(-max(h, w) // int(max_side)))
+    lo, hi = np.percentile(img[::f, ::f], [0.5, 99.5])
+    hi = hi if hi > lo else lo + 1.0
+    grey = np.clip((img - lo) / (hi - lo) * 255.0, 0, 255)
+    hb, wb = h // f, w // f
+    grey = grey[: hb * f, : wb * f].reshape(hb, f, wb, f).mean(axis=(1, 3))
+    rgb = np.repeat(grey.astype(np.uint8)[:, :, None], 3, axis=2)
+    # outlines: labelled pixels with a differently labelled 4-neighbour
+    lab = labels
+    edge = np.zeros(lab.shape, dtype=bool)
+    edge[1:, :] |= lab[1:, :] != lab[:-1, :]
+    edge[:-1, :] |= lab[:-1, :] != lab[1:, :]
+    edge[:, 1:] |= lab[:, 1:] != lab[:, :-1]
+    edge[:, :-1] |= lab[:, :-1] != lab[:, 1:]
+    edge &= lab > 0
+    n = int(lab.max())
+    colour = np.zeros((n + 1, 3), dtype=np.uint8)
+    for p in segmentation.particles:
+        colour[p.id] = _GREEN if p.accepted else (_ORANGE if p.reason == "border" else _RED)
+    edge_lab = np.where(edge, lab, 0)[: hb * f, : wb * f]
+    if f > 1:
+        edge_lab = edge_lab.reshape(hb, f, wb, f).max(axis=(1, 3))
+    on = edge_lab > 0
+    rgb[on] = colour[edge_lab[on]]
+    pil = Image.fromarray(rgb, mode="RGB")
+    draw = ImageDraw.Draw(pil)
+    for p in segmentation.particles:
+        r0, c0, r1, c1 = p.bbox
+        if max(r1 - r0, c1 - c0) / f < 12:
+            continue
+        y, x = p.centroid_px[0] / f, p.centroid_px[1] / f
+        col = _GREEN if p.accepted else (_ORANGE if p.reason == "border" else _RED)
+        draw.text((x - 4, y - 5), str(p.id), fill=col)
+    buf = io.BytesIO()
+    pil.save(buf, format="PNG", optimize=False)
+    return buf.getvalue()
