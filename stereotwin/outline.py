@@ -47,31 +47,56 @@ reasoning and measurements):
   fitted. The relative curvature error of a circle fitted to ``L`` unit-spaced
   points with staircase noise ``sigma ~ 0.3 px`` is about
   ``27 sigma r / L^2.5``: for ``r ~ 16 px`` (paper: 1.6 nm at 0.102 nm/px) it
-  exceeds 100% below ``L ~ 7`` and 40% below ``L = 10``, and a near-zero
-  curvature is a huge radius that dominates the weighted mean (measured on a
-  random cluster of radius-16 discs: one 5-pixel run fitted a 4,664 px circle
-  and pulled ``r_sphere`` to 97 px; with the default, 17.7 px). Collinear
-  runs are skipped as well.
+  exceeds 100% below ``L ~ 7`` and 40% below ``L = 10``.
+* **Flat facets** (``max_run_radius='feret'``). Every sphere of the packing
+  lies inside the particle, so the disc it projects to lies inside the
+  silhouette and its radius is at most the silhouette's maximum Feret radius
+  (:func:`feret_radius_px`). A run whose fitted circle is larger is a nearly
+  straight stretch (on noisy outlines, mostly pixel noise; radii of thousands
+  of pixels), not a sphere: it is left out of the weighted mean and reported
+  with the reason ``'facet'`` (short and collinear runs are reported too). On
+  clean union-of-balls silhouettes it rarely acts: 0 of 196 fitted runs of 20
+  silhouettes of 2.5 nm balls, 1 of 204 for 1.6 nm balls (a 315 px circle on
+  a particle of Feret radius 60 px, which alone had pulled that particle's
+  ``r_sphere`` from 1.22 to 1.95 ball radii). ``None`` restores the formula
+  without exclusion. No run left raises :class:`NoSphereRunError`.
 * **h.** ``h = r_sphere`` in pixels, as the paper says; any ``h_px`` can be
-  given.
+  given. In the cyclic reading an ``h`` no pixel pair reaches
+  (above :func:`max_roughness_h_px`) is clipped to that bound by
+  :func:`analyse_outline` and reported (``h_clipped``); :func:`roughness`
+  itself still rejects it.
+* **Splitting runs** (``split_rms_px``, off by default: not in the paper).
+  Shallow cusps between two spheres do not turn the offset-10 labels
+  concave, so one run can span two arcs and read large. With
+  ``split_rms_px`` a run whose circle fits with an RMS residual above it is
+  split at its interior pixel deepest inside the fitted circle. It removes
+  most of the bias on clean silhouettes but lowers ``r_sphere`` on noisy
+  segmented outlines, so it stays an option (numbers in ``docs/outline.md``).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy import ndimage
+from scipy.spatial import ConvexHull, QhullError
 
 from stereotwin.errors import ImageError, ParameterError
 
 __all__ = [
     "DEFAULT_MIN_RUN_LENGTH_PX",
+    "EXCLUSION_REASONS",
+    "NoSphereRunError",
     "OutlineAnalysis",
+    "RunFits",
     "analyse_outline",
     "convex_runs",
     "curvature_labels",
+    "feret_radius_px",
     "fit_circle",
+    "fit_convex_runs",
+    "max_roughness_h_px",
     "roughness",
     "roughness_terms",
     "sphere_radius",
@@ -394,19 +419,296 @@ def fit_circle(points) -> tuple[np.ndarray, float]:
     return c * scale + mean, float(r * scale)
 
 
+class NoSphereRunError(ParameterError):
+    """No convex run of the outline yields a sphere radius.
+
+    Every inclusion-maximum sequence was shorter than ``min_run_length``,
+    collinear, or a flat facet (fitted radius above the particle's own size).
+    """
+
+    code = "no_sphere_run"
+
+
+#: Reasons a convex run can be left out of the weighted mean of ``r_sphere``.
+EXCLUSION_REASONS = ("short", "collinear", "facet")
+
+
+def _hull_vertices(o: np.ndarray) -> np.ndarray:
+    """Points of ``o`` that are vertices of its convex hull (all points if degenerate)."""
+    u = np.unique(o, axis=0)
+    if len(u) < 4:
+        return u
+    try:
+        return u[ConvexHull(u).vertices]
+    except QhullError:  # collinear points: the two extremes along the line suffice
+        d = u - u.mean(axis=0)
+        t = d @ np.linalg.svd(d, full_matrices=False)[2][0]
+        return u[[int(np.argmin(t)), int(np.argmax(t))]]
+
+
+def feret_radius_px(outline) -> float:
+    """Maximum Feret radius of the outline's pixel set, pixels.
+
+    Half the maximum Feret diameter of the union of the outline's unit pixel
+    squares, measured along the direction of the farthest pair of pixel
+    centres: ``(max_ij |o_i - o_j| + 1) / 2``. A disc contained in the
+    particle has a radius of at most this value.
+
+    Parameters
+    ----------
+    outline : (k, 2) array_like
+        Outline ``(row, col)`` in pixels.
+
+    Returns
+    -------
+    float
+        Radius in pixels (``0.5`` for a single pixel).
+    """
+    v = _hull_vertices(_as_outline(outline).astype(np.float64))
+    d = np.linalg.norm(v[:, None, :] - v[None, :, :], axis=2)
+    return float((d.max() + 1.0) / 2.0)
+
+
+def max_roughness_h_px(outline) -> float:
+    """Largest ``h_px`` the cyclic ``ew:roughness`` admits on this outline.
+
+    ``min_i max_j |o_i - o_j|``: for larger ``h`` some pixel has no other
+    pixel at distance ``>= h`` and ``nu(i)`` of the cyclic reading does not
+    exist. It is at least half the largest pixel-centre distance, so any
+    ``h <= feret_radius_px(outline) - 0.5`` is admissible.
+
+    Parameters
+    ----------
+    outline : (k, 2) array_like
+        Outline ``(row, col)`` in pixels.
+
+    Returns
+    -------
+    float
+        Bound in pixels (``0`` for a single pixel).
+    """
+    o = _as_outline(outline).astype(np.float64)
+    v = _hull_vertices(o)  # the farthest point from any o_i is a hull vertex
+    far = np.zeros(len(o))
+    for a in range(0, len(o), 4096):
+        far[a : a + 4096] = np.linalg.norm(o[a : a + 4096, None, :] - v[None], axis=2).max(axis=1)
+    return float(far.min())
+
+
+def _resolve_max_radius(o: np.ndarray, max_run_radius) -> float:
+    if max_run_radius is None:
+        return float("inf")
+    if isinstance(max_run_radius, str):
+        if max_run_radius == "feret":
+            return feret_radius_px(o)
+        raise ParameterError(
+            f"max_run_radius must be 'feret', a number of pixels or None, "
+            f"got {max_run_radius!r}"
+        )
+    v = float(max_run_radius)
+    if not np.isfinite(v) or v <= 0:
+        raise ParameterError(f"max_run_radius must be a positive number of pixels, got {max_run_radius!r}")
+    return v
+
+
+def _circle_rms(points: np.ndarray) -> tuple[float, float, np.ndarray]:
+    c, r = fit_circle(points)
+    e = np.linalg.norm(points - c, axis=1) - r
+    return r, float(np.sqrt(np.mean(e**2))), e
+
+
+@dataclass
+class RunFits:
+    """Convex runs of one outline: what entered the weighted mean and what did not.
+
+    Attributes
+    ----------
+    runs : list of (start, length)
+        Runs (or, with splitting, pieces of runs) in the weighted mean.
+        ``start`` indexes the outline, ``length`` counts pixels; pieces of one
+        run share their split pixel.
+    radii_px : (len(runs),) ndarray of float64
+        Fitted circle radius of each, pixels.
+    rms_px : (len(runs),) ndarray of float64
+        Root-mean-square geometric residual of each fit, pixels.
+    excluded_runs : list of (start, length)
+        Runs left out of the mean.
+    excluded_reasons : list of str
+        One of :data:`EXCLUSION_REASONS` per excluded run: ``'short'`` (fewer
+        than ``min_run_length`` pixels), ``'collinear'`` (no finite circle),
+        ``'facet'`` (fitted radius above ``max_run_radius_px``).
+    excluded_radii_px : (len(excluded_runs),) ndarray of float64
+        Fitted radius (NaN where no circle was fitted).
+    max_run_radius_px : float
+        Largest radius accepted as a sphere (``inf``: no bound).
+    n_split : int
+        Number of splits made (0 without ``split_rms_px``).
+    """
+
+    runs: list
+    radii_px: np.ndarray
+    rms_px: np.ndarray
+    excluded_runs: list
+    excluded_reasons: list
+    excluded_radii_px: np.ndarray
+    max_run_radius_px: float
+    n_split: int
+
+    @property
+    def weights(self) -> np.ndarray:
+        """``#I = m`` (pixels minus one) of each run in the mean."""
+        return np.array([length - 1 for _, length in self.runs], dtype=np.float64)
+
+    @property
+    def n_excluded(self) -> dict:
+        """Number of excluded runs by reason."""
+        return {why: self.excluded_reasons.count(why) for why in EXCLUSION_REASONS}
+
+    def mean_radius_px(self) -> float:
+        """Weighted mean radius ``r_sphere`` (§2.4), pixels.
+
+        Raises
+        ------
+        NoSphereRunError
+            If no run is left.
+        """
+        if not self.runs:
+            n = self.n_excluded
+            raise NoSphereRunError(
+                "no convex run of the outline gives a sphere radius: of "
+                f"{len(self.excluded_runs)} convex runs, "
+                f"{n['short']} shorter than the minimum run length, {n['collinear']} collinear, "
+                f"{n['facet']} flat facets (fitted radius above {self.max_run_radius_px:.4g} px, "
+                "the particle's own size); use a finer or less noisy image, a smaller "
+                "min_run_length, or max_run_radius=None"
+            )
+        w = self.weights
+        return float((self.radii_px * w).sum() / w.sum())
+
+
+def fit_convex_runs(
+    outline,
+    offset: int = 10,
+    *,
+    min_run_length: int = DEFAULT_MIN_RUN_LENGTH_PX,
+    cyclic: bool = True,
+    max_run_radius="feret",
+    split_rms_px: float | None = None,
+) -> RunFits:
+    """Fit a circle to every inclusion-maximum sequence and sort out the unusable ones (§2.4).
+
+    Parameters
+    ----------
+    outline : (k, 2) array_like
+        Outline ``(row, col)`` in pixels, as from :func:`trace_outline`.
+    offset : int, default 10
+        Label offset of :func:`curvature_labels`.
+    min_run_length : int, default DEFAULT_MIN_RUN_LENGTH_PX (10)
+        Runs with fewer pixels are not fitted (reason ``'short'``); >= 3.
+    cyclic : bool, default True
+        Cyclic indexing of labels and runs; ``False`` is the paper's clamped
+        reading.
+    max_run_radius : 'feret', float or None, default 'feret'
+        Largest fitted radius that counts as a sphere of the packing. Every
+        sphere lies inside the particle, so the disc it projects to lies in
+        the silhouette and its diameter cannot exceed the silhouette's; a
+        larger fitted circle is a flat facet (a nearly straight run, mostly
+        pixel noise), reason ``'facet'``. ``'feret'``: the maximum Feret
+        radius (:func:`feret_radius_px`); a number: that bound in pixels;
+        ``None``: no bound (the paper's formula without exclusion).
+    split_rms_px : float, optional
+        Not in the paper; default ``None`` (off). When given, a run whose circle
+        fit has a root-mean-square residual above ``split_rms_px`` and that
+        is long enough for two pieces of ``min_run_length`` pixels is split at
+        its interior pixel farthest inside the fitted circle (where two arcs
+        meet in a cusp too shallow for the offset-10 label), both pieces
+        keeping that pixel; pieces are examined again. See ``docs/outline.md``
+        for the measurements.
+
+    Returns
+    -------
+    RunFits
+    """
+    o = _as_outline(outline)
+    if int(min_run_length) != min_run_length or min_run_length < 3:
+        raise ParameterError(f"min_run_length must be an integer >= 3, got {min_run_length!r}")
+    min_len = int(min_run_length)
+    if split_rms_px is not None:
+        split_rms_px = float(split_rms_px)
+        if not np.isfinite(split_rms_px) or split_rms_px <= 0:
+            raise ParameterError(f"split_rms_px must be a positive number of pixels, got {split_rms_px!r}")
+    bound = _resolve_max_radius(o, max_run_radius)
+    k = o.shape[0]
+    of = o.astype(np.float64)
+    labels = curvature_labels(o, offset, cyclic=cyclic)
+    used, radii, rms = [], [], []
+    excl, why, excl_r = [], [], []
+    n_split = 0
+
+    def exclude(run, reason, radius):
+        excl.append(run)
+        why.append(reason)
+        excl_r.append(radius)
+
+    for start, length in convex_runs(labels, cyclic=cyclic):
+        if length < min_len:
+            exclude((start, length), "short", np.nan)
+            continue
+        pts = of[_run_indices(start, length, k)]
+        stack = [(0, length)]
+        pieces = []
+        while stack:
+            a, n = stack.pop()
+            try:
+                r, s, e = _circle_rms(pts[a : a + n])
+            except ParameterError:  # collinear: no finite circle
+                pieces.append((a, n, None, None))
+                continue
+            if split_rms_px is not None and s > split_rms_px and n >= 2 * min_len - 1:
+                lo, hi = min_len - 1, n - min_len  # both pieces keep >= min_len pixels
+                cut = lo + int(np.argmin(e[lo : hi + 1]))
+                stack.append((a + cut, n - cut))
+                stack.append((a, cut + 1))
+                n_split += 1
+                continue
+            pieces.append((a, n, r, s))
+        for a, n, r, s in sorted(pieces, key=lambda t: t[0]):
+            run = ((start + a) % k, n)
+            if r is None:
+                exclude(run, "collinear", np.nan)
+            elif r > bound:
+                exclude(run, "facet", r)
+            else:
+                used.append(run), radii.append(r), rms.append(s)
+    return RunFits(
+        runs=used,
+        radii_px=np.asarray(radii, dtype=np.float64),
+        rms_px=np.asarray(rms, dtype=np.float64),
+        excluded_runs=excl,
+        excluded_reasons=why,
+        excluded_radii_px=np.asarray(excl_r, dtype=np.float64),
+        max_run_radius_px=bound,
+        n_split=n_split,
+    )
+
+
 def sphere_radius(
     outline,
     offset: int = 10,
     *,
     min_run_length: int = DEFAULT_MIN_RUN_LENGTH_PX,
     cyclic: bool = True,
+    max_run_radius="feret",
+    split_rms_px: float | None = None,
 ) -> tuple[float, list[tuple[int, int]], np.ndarray]:
     """Sphere radius ``r_sphere`` from the convex runs of an outline (§2.4).
 
     ``r_sphere = sum_I r_I #I / sum_I #I`` over the inclusion-maximum
     sequences ``I = (o_l, ..., o_{l+m})``, ``r_I`` the geometric least-squares
     circle radius of ``I`` (:func:`fit_circle`) and ``#I = m`` as printed (the
-    run's pixel count minus one, i.e. the number of steps it spans).
+    run's pixel count minus one, i.e. the number of steps it spans). Runs that
+    are too short, collinear or flat facets are left out
+    (:func:`fit_convex_runs`, which also reports them).
 
     Parameters
     ----------
@@ -417,51 +719,34 @@ def sphere_radius(
     min_run_length : int, default DEFAULT_MIN_RUN_LENGTH_PX (10)
         Runs with fewer pixels are not fitted (their sagitta is below the
         pixel staircase, so the fitted radius is undetermined); must be >= 3.
-        Collinear runs are skipped too.
     cyclic : bool, default True
         Cyclic indexing of labels and runs; ``False`` is the paper's clamped
         reading.
+    max_run_radius : 'feret', float or None, default 'feret'
+        Facet bound, see :func:`fit_convex_runs`.
+    split_rms_px : float, optional
+        Split runs that one circle fits badly, see :func:`fit_convex_runs`.
 
     Returns
     -------
     r_sphere_px : float
         Weighted mean radius in pixels.
     runs : list of (start, length)
-        The runs that were fitted (see :func:`convex_runs`).
+        The runs in the mean (see :func:`convex_runs`).
     run_radii_px : (len(runs),) ndarray of float64
         Fitted radius of each of those runs, in pixels.
 
     Raises
     ------
-    ParameterError
-        If no run can be fitted (no convex run of ``min_run_length`` pixels).
+    NoSphereRunError
+        (a :class:`ParameterError`) if no run is left.
     """
-    o = _as_outline(outline)
-    if int(min_run_length) != min_run_length or min_run_length < 3:
-        raise ParameterError(f"min_run_length must be an integer >= 3, got {min_run_length!r}")
-    k = o.shape[0]
-    labels = curvature_labels(o, offset, cyclic=cyclic)
-    used, radii = [], []
-    for start, length in convex_runs(labels, cyclic=cyclic):
-        if length < min_run_length:
-            continue
-        try:
-            _, r = fit_circle(o[_run_indices(start, length, k)])
-        except ParameterError:  # collinear run: no finite circle
-            continue
-        used.append((start, length))
-        radii.append(r)
-    if not used:
-        raise ParameterError(
-            f"the outline has no fittable convex run of at least {min_run_length} pixels "
-            f"(offset {offset}); use a finer image or a smaller min_run_length"
-        )
-    radii = np.asarray(radii, dtype=np.float64)
-    weights = np.array([length - 1 for _, length in used], dtype=np.float64)  # #I = m
-    return float((radii * weights).sum() / weights.sum()), used, radii
+    fits = fit_convex_runs(outline, offset, min_run_length=min_run_length, cyclic=cyclic,
+                           max_run_radius=max_run_radius, split_rms_px=split_rms_px)
+    return fits.mean_radius_px(), fits.runs, fits.radii_px
 
 
-def roughness_terms(outline, h, *, cyclic: bool = True) -> tuple[np.ndarray, np.ndarray]:
+def roughness_terms(outline, h_px, *, cyclic: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """Per-pixel terms of ``ew:roughness`` and the end indices ``nu(i)``.
 
     Term ``i`` is ``(polyline length from o_i to o_nu(i)) / |o_i - o_nu(i)|``
@@ -474,8 +759,8 @@ def roughness_terms(outline, h, *, cyclic: bool = True) -> tuple[np.ndarray, np.
     ----------
     outline : (k, 2) array_like
         Outline ``(row, col)`` in pixels.
-    h : float
-        Resolution parameter in pixels (the paper's ``h = r_sphere``), > 0.
+    h_px : float
+        Resolution parameter ``h`` in pixels (the paper's ``h = r_sphere``), > 0.
     cyclic : bool, default True
         ``True``: ``nu(i)`` is searched forward around the closed outline
         (indices modulo ``k``) and all ``k`` pixels get a term.
@@ -492,13 +777,14 @@ def roughness_terms(outline, h, *, cyclic: bool = True) -> tuple[np.ndarray, np.
     Raises
     ------
     ParameterError
-        If ``h <= 0``, ``k < 2``, or (cyclic) ``h`` exceeds the distance from
-        some pixel to every other one, or a chord is zero.
+        If ``h_px <= 0``, ``k < 2``, or (cyclic) ``h_px`` exceeds the distance
+        from some pixel to every other one (above :func:`max_roughness_h_px`),
+        or a chord is zero.
     """
     o = _as_outline(outline).astype(np.float64)
-    h = float(h)
+    h = float(h_px)
     if not np.isfinite(h) or h <= 0:
-        raise ParameterError(f"h must be a positive number of pixels, got {h!r}")
+        raise ParameterError(f"h_px must be a positive number of pixels, got {h_px!r}")
     k = o.shape[0]
     if k < 2:
         raise ParameterError("roughness needs an outline of at least 2 pixels")
@@ -534,8 +820,8 @@ def roughness_terms(outline, h, *, cyclic: bool = True) -> tuple[np.ndarray, np.
         chord_last = np.linalg.norm(ext[nu] - o, axis=1)
         if np.any((nu == last) & (chord_last < h)):
             raise ParameterError(
-                f"h = {h:g} px exceeds the distance from some outline pixel to every other one; "
-                "choose a smaller h"
+                f"h_px = {h:g} exceeds the distance from some outline pixel to every other one "
+                f"(at most {max_roughness_h_px(o):.4g} px on this outline); choose a smaller h_px"
             )
     chord = np.linalg.norm(ext[nu] - ext[i], axis=1)
     if np.any(chord == 0):
@@ -543,7 +829,7 @@ def roughness_terms(outline, h, *, cyclic: bool = True) -> tuple[np.ndarray, np.
     return (cum[nu] - cum[i]) / chord, nu
 
 
-def roughness(outline, h, *, cyclic: bool = True) -> float:
+def roughness(outline, h_px, *, cyclic: bool = True) -> float:
     """Outline roughness ``gamma_O`` (``ew:roughness``).
 
     ``gamma_O = (1/k) sum_{i=1}^{k-1} L(o_i, o_nu(i)) / |o_i - o_nu(i)|`` with
@@ -554,8 +840,8 @@ def roughness(outline, h, *, cyclic: bool = True) -> float:
     ----------
     outline : (k, 2) array_like
         Outline ``(row, col)`` in pixels.
-    h : float
-        Resolution parameter in pixels (``h = r_sphere_px`` in the paper).
+    h_px : float
+        Resolution parameter ``h`` in pixels (``h = r_sphere_px`` in the paper), > 0.
     cyclic : bool, default True
         ``True``: ``nu`` searched forward around the closed outline, every
         pixel counted, mean over ``k`` terms. ``False``: the literal print
@@ -567,8 +853,10 @@ def roughness(outline, h, *, cyclic: bool = True) -> float:
         Dimensionless, ``>= 1`` for the cyclic reading (a polyline is never
         shorter than its chord).
     """
-    terms, _ = roughness_terms(outline, h, cyclic=cyclic)
+    terms, _ = roughness_terms(outline, h_px, cyclic=cyclic)
     return float(terms.sum() / _as_outline(outline).shape[0])
+
+
 
 
 @dataclass
@@ -582,9 +870,10 @@ class OutlineAnalysis:
     labels : (k,) ndarray of int8
         Convex (+1) / concave (-1) / collinear (0) labels.
     runs : list of (start, length)
-        Fitted convex runs.
+        Convex runs in the weighted mean of ``r_sphere`` (pieces of runs when
+        ``split_rms_px`` is given).
     run_radii_px : (len(runs),) ndarray of float64
-        Circle radius of each fitted run, pixels.
+        Circle radius of each of those runs, pixels.
     r_sphere_px, r_sphere_nm : float
         Weighted mean radius, pixels and nm.
     roughness : float
@@ -595,6 +884,23 @@ class OutlineAnalysis:
         Label offset in outline indices.
     h_px : float
         Resolution parameter used for ``roughness``, pixels.
+    excluded_runs : list of (start, length)
+        Convex runs left out of the mean.
+    excluded_reasons : list of str
+        Why, one of :data:`EXCLUSION_REASONS` per excluded run.
+    excluded_run_radii_px : (len(excluded_runs),) ndarray of float64
+        Their fitted radius, pixels (NaN where none was fitted).
+    max_run_radius_px : float
+        Largest radius accepted as a sphere, pixels (``inf``: no bound).
+    h_requested_px : float
+        ``h`` asked for (``r_sphere_px`` or the given ``h_px``), pixels.
+    h_clipped : bool
+        True when ``h_requested_px`` exceeded :func:`max_roughness_h_px` and
+        ``h_px`` is that bound instead.
+    run_rms_px : (len(runs),) ndarray of float64
+        Root-mean-square residual of each circle fit, pixels.
+    n_split : int
+        Splits made by ``split_rms_px`` (0 when off).
     """
 
     outline: np.ndarray
@@ -607,6 +913,19 @@ class OutlineAnalysis:
     pixel_size_nm: float
     offset: int
     h_px: float
+    excluded_runs: list = field(default_factory=list)
+    excluded_reasons: list = field(default_factory=list)
+    excluded_run_radii_px: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    max_run_radius_px: float = float("inf")
+    h_requested_px: float = float("nan")
+    h_clipped: bool = False
+    run_rms_px: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    n_split: int = 0
+
+    @property
+    def n_excluded(self) -> dict:
+        """Number of excluded runs by reason (keys :data:`EXCLUSION_REASONS`)."""
+        return {why: self.excluded_reasons.count(why) for why in EXCLUSION_REASONS}
 
 
 def analyse_outline(
@@ -617,6 +936,8 @@ def analyse_outline(
     h_px: float | None = None,
     min_run_length: int = DEFAULT_MIN_RUN_LENGTH_PX,
     cyclic: bool = True,
+    max_run_radius="feret",
+    split_rms_px: float | None = None,
 ) -> OutlineAnalysis:
     """Full §2.4 outline analysis of the largest particle in a mask.
 
@@ -629,33 +950,62 @@ def analyse_outline(
     offset : int, default 10
         Label offset.
     h_px : float, optional
-        Roughness resolution in pixels; default ``r_sphere_px`` (paper).
+        Roughness resolution in pixels; default ``r_sphere_px`` (paper). A value
+        above :func:`max_roughness_h_px` of the outline (no pixel that far from
+        some other) is clipped to it in the cyclic reading and reported in
+        ``h_clipped``; the literal reading (``cyclic=False``) needs no clip.
     min_run_length : int, default 10
         See :func:`sphere_radius`.
     cyclic : bool, default True
         Cyclic indexing throughout; ``False`` is the paper's clamped print.
+    max_run_radius : 'feret', float or None, default 'feret'
+        Facet bound in pixels, see :func:`fit_convex_runs`.
+    split_rms_px : float, optional
+        Split badly fitted runs, see :func:`fit_convex_runs` (default off).
 
     Returns
     -------
     OutlineAnalysis
+
+    Raises
+    ------
+    ImageError
+        Empty or non-2D mask.
+    NoSphereRunError
+        No convex run gives a sphere radius (all short, collinear or facets).
+    ParameterError
+        Invalid parameters.
     """
     ps = float(pixel_size_nm)
     if not np.isfinite(ps) or ps <= 0:
         raise ParameterError(f"pixel_size_nm must be a positive number, got {pixel_size_nm!r}")
     o = trace_outline(mask)
     labels = curvature_labels(o, offset, cyclic=cyclic)
-    r_px, runs, radii = sphere_radius(o, offset, min_run_length=min_run_length, cyclic=cyclic)
-    h = r_px if h_px is None else float(h_px)
+    fits = fit_convex_runs(o, offset, min_run_length=min_run_length, cyclic=cyclic,
+                           max_run_radius=max_run_radius, split_rms_px=split_rms_px)
+    r_px = fits.mean_radius_px()
+    h_req = r_px if h_px is None else float(h_px)
+    h = h_req
+    if cyclic and np.isfinite(h_req) and h_req > 0:
+        h = min(h_req, max_roughness_h_px(o))
     gamma = roughness(o, h, cyclic=cyclic)
     return OutlineAnalysis(
         outline=o,
         labels=labels,
-        runs=runs,
-        run_radii_px=radii,
+        runs=fits.runs,
+        run_radii_px=fits.radii_px,
         r_sphere_px=r_px,
         r_sphere_nm=r_px * ps,
         roughness=gamma,
         pixel_size_nm=ps,
         offset=int(offset),
         h_px=h,
+        excluded_runs=fits.excluded_runs,
+        excluded_reasons=fits.excluded_reasons,
+        excluded_run_radii_px=fits.excluded_radii_px,
+        max_run_radius_px=fits.max_run_radius_px,
+        h_requested_px=h_req,
+        h_clipped=bool(h < h_req),
+        run_rms_px=fits.rms_px,
+        n_split=fits.n_split,
     )

@@ -8,11 +8,16 @@ from scipy import ndimage
 
 from stereotwin.errors import ImageError, ParameterError
 from stereotwin.outline import (
+    EXCLUSION_REASONS,
+    NoSphereRunError,
     OutlineAnalysis,
     analyse_outline,
     convex_runs,
     curvature_labels,
+    feret_radius_px,
     fit_circle,
+    fit_convex_runs,
+    max_roughness_h_px,
     roughness,
     roughness_terms,
     sphere_radius,
@@ -274,19 +279,173 @@ def test_sphere_radius_union_of_discs(radius, count, ring, cyclic):
     assert all(length >= 10 for _, length in runs)
 
 
-def test_min_run_length_guards_against_near_straight_runs():
-    # Random cluster of 15 discs of radius 16 (seed 14): one 5-pixel convex run is
-    # nearly straight and fits a 4,664 px circle, which drags the weighted mean to
-    # ~97 px; the default minimum (10 px) skips it (17.7 px, +11%: long runs there
-    # bridge shallow cusps, a property of the offset-10 labels).
-    r, rng = 16, np.random.default_rng(14)
-    rad = 2.2 * r * np.sqrt(rng.random(15))
-    ph = rng.random(15) * 2 * np.pi
+def random_disc_cluster(r, seed, count=15):
+    """``count`` discs of radius ``r``, centres uniform in a disc of radius 2.2 r."""
+    rng = np.random.default_rng(seed)
+    rad = 2.2 * r * np.sqrt(rng.random(count))
+    ph = rng.random(count) * 2 * np.pi
     n = int(2 * (2.2 * r + r) + 12)
     cen = np.c_[n / 2 + rad * np.sin(ph), n / 2 + rad * np.cos(ph)]
-    o = trace_outline(union_of_discs(cen, r, n))
-    assert sphere_radius(o, min_run_length=5)[0] > 3 * r
+    return union_of_discs(cen, r, n)
+
+
+def test_min_run_length_and_facets_guard_against_near_straight_runs():
+    # Random cluster of 15 discs of radius 16 (seed 14): one 5-pixel convex run is
+    # nearly straight and fits a 4,664 px circle, which drags the weighted mean to
+    # ~97 px in the formula without exclusion. The default minimum (10 px) skips it
+    # (17.7 px, +11%: long runs there bridge shallow cusps, a property of the
+    # offset-10 labels); with min_run_length=5 the facet bound (Feret radius) does.
+    r = 16
+    o = trace_outline(random_disc_cluster(r, 14))
+    assert sphere_radius(o, min_run_length=5, max_run_radius=None)[0] > 3 * r
     assert abs(sphere_radius(o)[0] / r - 1) < 0.15
+    fits = fit_convex_runs(o, min_run_length=5)
+    facet = np.array(fits.excluded_reasons) == "facet"
+    assert facet.sum() >= 1 and fits.excluded_radii_px[facet].max() > 1000
+    assert np.all(fits.excluded_radii_px[facet] > fits.max_run_radius_px)
+    assert np.all(fits.radii_px <= fits.max_run_radius_px)
+    assert abs(fits.mean_radius_px() / r - 1) < 0.15
+
+
+def test_feret_radius_and_h_bound_match_brute_force():
+    # Square of n x n pixels: the farthest outline pixel centres are opposite corners,
+    # (n - 1) sqrt 2 apart; the Feret radius adds half a pixel on each side.
+    sq = np.zeros((30, 30), bool)
+    sq[5:25, 5:25] = True
+    assert np.isclose(feret_radius_px(trace_outline(sq)), (19 * np.sqrt(2) + 1) / 2)
+    assert feret_radius_px(np.array([[3, 4]])) == 0.5
+    for seed in range(5):
+        rng = np.random.default_rng(seed)
+        f = ndimage.gaussian_filter(rng.standard_normal((60, 60)), 3)
+        o = trace_outline(f > np.quantile(f, 0.5))
+        d = np.linalg.norm(o[:, None, :] - o[None, :, :], axis=2)
+        assert np.isclose(feret_radius_px(o), (d.max() + 1) / 2)
+        h_max = max_roughness_h_px(o)
+        assert h_max == d.max(axis=1).min()  # exact: same floating-point distances
+        assert h_max >= d.max() / 2  # triangle inequality
+        assert np.isfinite(roughness(o, h_max))  # the bound itself is admissible
+        with pytest.raises(ParameterError):
+            roughness(o, h_max + 1e-6)
+
+
+def test_facet_exclusion_bookkeeping_and_no_run_error():
+    # Ring of 10 discs of radius 16: 10 runs with radii 15.6 .. 16.6 px. A bound of
+    # 16 px must exclude exactly those above it, keep the rest, and the mean must be
+    # the weighted mean of what is kept.
+    o = trace_outline(ring_of_discs(16, 10, 2.6))
+    full = fit_convex_runs(o, max_run_radius=None)
+    assert full.max_run_radius_px == np.inf and full.n_excluded["facet"] == 0
+    cut = fit_convex_runs(o, max_run_radius=16.0)
+    above = full.radii_px > 16.0
+    assert 0 < above.sum() < len(full.runs)
+    assert cut.runs == [run for run, a in zip(full.runs, above) if not a]
+    assert [run for run, why in zip(cut.excluded_runs, cut.excluded_reasons) if why == "facet"] == [
+        run for run, a in zip(full.runs, above) if a
+    ]
+    w = np.array([ln - 1 for _, ln in cut.runs], float)
+    assert np.isclose(cut.mean_radius_px(), (cut.radii_px * w).sum() / w.sum())
+    # Short runs are reported with no radius.
+    short = [run for run in convex_runs(curvature_labels(o)) if run[1] < 10]
+    assert [r for r, why in zip(full.excluded_runs, full.excluded_reasons) if why == "short"] == short
+    assert set(full.excluded_reasons) <= set(EXCLUSION_REASONS)
+    # Nothing left: a typed error (a ParameterError) that says why.
+    with pytest.raises(NoSphereRunError, match="flat facets") as err:
+        sphere_radius(o, max_run_radius=1.0)
+    assert err.value.code == "no_sphere_run" and isinstance(err.value, ParameterError)
+    with pytest.raises(ParameterError):
+        fit_convex_runs(o, max_run_radius="circle")
+
+
+def _noisy_highres_mask():
+    """Bright-field image of 40 balls of 2.5 nm at 0.102 nm/px, 200 e/px, Otsu mask.
+
+    At this dose the segmented outline is noisy: its nearly straight convex runs fit
+    circles of thousands of pixels; before the facet bound analyse_outline passed one
+    of them on as h and raised (h = 4677 px).
+    """
+    from stereotwin.segmentation import segment_highres
+    from stereotwin.synthetic import render_highres_particle, union_of_balls
+
+    rng = np.random.default_rng(1)
+    u = rng.normal(size=(40, 3))
+    u /= np.linalg.norm(u, axis=1)[:, None]
+    centres = u * 6.0 * rng.uniform(0, 1, 40)[:, None] ** (1 / 3)
+    vox, _ = union_of_balls(centres, 2.5, 0.102)
+    hr = render_highres_particle(vox, 0.102, seed=1, dose_e_per_px=200.0)
+    mask, _ = segment_highres(hr.image, 0.102)
+    return mask
+
+
+def test_noisy_highres_mask_gives_finite_r_sphere():
+    mask = _noisy_highres_mask()
+    o = trace_outline(mask)
+    # The formula without exclusion: a run far larger than the particle dominates.
+    lit = fit_convex_runs(o, max_run_radius=None)
+    assert lit.radii_px.max() > 10 * feret_radius_px(o)
+    a = analyse_outline(mask, 0.102)
+    assert np.isfinite(a.r_sphere_px) and 0 < a.r_sphere_px <= a.max_run_radius_px
+    assert np.isclose(a.max_run_radius_px, feret_radius_px(o))
+    assert a.n_excluded["facet"] >= 1
+    facet = np.array(a.excluded_reasons) == "facet"
+    assert np.all(a.excluded_run_radii_px[facet] > a.max_run_radius_px)
+    assert len(a.excluded_runs) == len(a.excluded_reasons) == len(a.excluded_run_radii_px)
+    assert not a.h_clipped and a.h_px == a.r_sphere_px <= max_roughness_h_px(o)
+    assert np.isfinite(a.roughness) and a.roughness >= 1
+    # Without the bound r_sphere is absurd, but h is clipped instead of raising.
+    b = analyse_outline(mask, 0.102, max_run_radius=None)
+    assert b.r_sphere_px > 10 * feret_radius_px(o)
+    assert b.h_clipped and b.h_px == max_roughness_h_px(o) < b.h_requested_px == b.r_sphere_px
+    assert np.isclose(b.roughness, roughness(o, b.h_px))
+    # A given h_px that is too large is clipped as well; the literal reading needs no clip.
+    c = analyse_outline(mask, 0.102, h_px=1e4)
+    assert c.h_clipped and c.h_px == max_roughness_h_px(o) and c.h_requested_px == 1e4
+    d = analyse_outline(mask, 0.102, h_px=1e4, cyclic=False)
+    assert not d.h_clipped and d.h_px == 1e4 and np.isfinite(d.roughness)
+
+
+def test_split_runs_two_arcs_and_single_arcs():
+    # Two discs of radius 20 whose centres are 8 px apart: both cusps are so shallow
+    # that the offset-10 labels stay convex and one run spans both arcs (measured fit
+    # 21.9 px, RMS residual 1.37 px). Split at RMS 0.4 px it gives one piece per arc;
+    # each piece is a digitised arc of radius 20 whose pixel centres lie within 1 px
+    # inside the circle (measured 19.6 px, RMS 0.26 px).
+    r, d, n = 20, 8, 60
+    c = np.array([[n / 2 - 0.3, n / 2 - d / 2 + 0.1], [n / 2 - 0.3, n / 2 + d / 2 + 0.1]])
+    o = trace_outline(union_of_discs(c, r, n))
+    paper = fit_convex_runs(o)
+    assert len(paper.runs) == 1 and paper.radii_px[0] > r + 1 and paper.rms_px[0] > 1.0
+    split = fit_convex_runs(o, split_rms_px=0.4)
+    assert split.n_split == 1 and len(split.runs) == 2
+    assert np.all((split.radii_px > r - 1) & (split.radii_px < r))
+    assert np.all(split.rms_px <= 0.4)
+    # The pieces share the split pixel, so the run's weight m is kept.
+    assert split.weights.sum() == paper.weights.sum()
+    (s0, l0), (s1, l1) = split.runs
+    assert s1 == (s0 + l0 - 1) % len(o) and l0 + l1 - 1 == paper.runs[0][1]
+    assert all(ln >= 10 for _, ln in split.runs)
+    # Runs that are single arcs fit within the pixel staircase (RMS < 0.35 px) and are
+    # never split: the ring shapes give exactly the paper's runs.
+    for radius, count, ring in [(12, 10, 2.6), (16, 14, 3.0), (20, 14, 3.0)]:
+        o = trace_outline(ring_of_discs(radius, count, ring))
+        a, b = fit_convex_runs(o), fit_convex_runs(o, split_rms_px=0.4)
+        assert b.n_split == 0 and b.runs == a.runs and np.array_equal(a.radii_px, b.radii_px)
+    with pytest.raises(ParameterError):
+        fit_convex_runs(o, split_rms_px=0.0)
+
+
+def test_split_runs_reduce_bias_on_random_clusters():
+    # Random clusters of 15 discs of radius 12 (seeds 0-7): shallow cusps make runs
+    # bridge two arcs. Measured mean error on these 8 seeds: paper +18.8%, split at
+    # RMS 0.4 px +0.9% (worst single cluster +12%); over 20 seeds +16.5% and +1.3%.
+    # Bars: the split mean within 5% of r, and at least 5 points of bias removed.
+    r = 12
+    paper, split = [], []
+    for seed in range(8):
+        o = trace_outline(random_disc_cluster(r, seed))
+        paper.append(sphere_radius(o)[0] / r - 1)
+        split.append(sphere_radius(o, split_rms_px=0.4)[0] / r - 1)
+    assert abs(np.mean(split)) < 0.05
+    assert np.mean(paper) - np.mean(split) > 0.05
 
 
 def test_sphere_radius_weighting_and_disc():
@@ -379,6 +538,7 @@ def test_roughness_matches_brute_force():
 
 def test_roughness_errors():
     o = trace_outline(disc_mask(10)[0])
+    assert roughness(o, h_px=5.0) == roughness(o, 5.0)  # the parameter is named h_px
     with pytest.raises(ParameterError):
         roughness(o, 0.0)
     with pytest.raises(ParameterError):
@@ -400,7 +560,10 @@ def test_analyse_outline_units_and_defaults():
     assert np.isclose(a.roughness, roughness(a.outline, a.r_sphere_px))
     assert np.array_equal(a.labels, curvature_labels(a.outline, 10))
     assert a.offset == 10 and a.pixel_size_nm == 0.102
-    assert len(a.runs) == len(a.run_radii_px) == 10
+    assert len(a.runs) == len(a.run_radii_px) == len(a.run_rms_px) == 10
+    assert a.n_excluded == {"short": len(a.excluded_runs), "collinear": 0, "facet": 0}
+    assert a.max_run_radius_px == feret_radius_px(a.outline) and a.n_split == 0
+    assert not a.h_clipped and a.h_requested_px == a.h_px
     c = analyse_outline(m, 0.102, h_px=8.0)
     assert c.h_px == 8.0 and c.roughness < a.roughness  # shorter chords: less detour each
     with pytest.raises(ParameterError):
