@@ -1,17 +1,29 @@
 """Benchmark: low-resolution segmentation + radius functions on a 4096 x 4096 synthetic scene.
 
-Times, on one image with ~1,000 particles (``stereotwin.synthetic.render_lowres_scene``):
+Times, on one image with ~1,000 particles (``stereotwin.synthetic.render_lowres_scene``),
+side by side in one run:
 
-* StereoTwin: ``segment_lowres`` (Otsu, classification of every component) followed by
-  ``radial.radius_functions`` (kappa = 1024) of all accepted particles;
-* (a) a plain per-particle loop over ``skimage.measure.regionprops`` computing the same
-  outputs (label, per-region image, centroid, area, solidity, bbox, and the radius function
-  of each region with a per-particle call), after the same threshold / fill / label;
+* StereoTwin: ``segment_lowres`` (Otsu, classification of every component, vectorised over
+  components) followed by ``radial.radius_functions`` (kappa = 1024) of all accepted
+  particles in one call;
+* (a) the plain per-particle baseline computing the same outputs: the same whole-image
+  stages (``segmentation._prepare``: smoothing, Otsu, polarity, local background, holes,
+  labels, touching test), then a Python loop over ``skimage.measure.regionprops`` that
+  classifies each region on its own crop (region image, its own distance transform,
+  h-maxima, convex hull, star rays, neighbour ring, thickness fit: the per-component
+  functions of ``stereotwin.segmentation``) and computes the radius function of each
+  accepted region with a per-particle ``radial.radius_function`` call. The bench checks
+  that labels, every accept/reject decision and the radius functions agree;
 * (b) the peer ParticleSpy (PyPI ``particlespy``), installed by this script into its own
   virtual environment under ``bench/out/`` (never a project dependency), run in a
-  subprocess on the same image: its segmentation ``segptcls.process`` on the whole image,
-  and its per-particle ``particle_analysis`` on a 1024 x 1024 crop (it allocates whole-image
-  arrays per particle, so the whole image would take far too long), reported per particle.
+  subprocess on the same image: its segmentation ``segptcls.process`` on the whole image
+  (threshold + clear_border + remove_small_objects: no classification), and its
+  per-particle ``particle_analysis`` on a 1024 x 1024 crop (it allocates whole-image arrays
+  per particle, so the whole image would take far too long), reported per particle.
+
+Ratios are ``time of the other method / time of StereoTwin`` (> 1: StereoTwin is faster).
+Each of StereoTwin and (a) runs ``--repeats`` times, interleaved; the table shows the
+fastest run of each and lists all of them.
 
 Usage: ``.venv/bin/python bench/bench_segmentation.py [--size 4096] [--particles 1000]``.
 """
@@ -20,6 +32,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import subprocess
 import sys
@@ -51,9 +64,10 @@ params = parameters()
 # particles dark in bright field: ParticleSpy thresholds "data > t", so invert
 params.generate(threshold="otsu", invert=dark, gaussian=1, min_size=20)
 sig = hs.signals.Signal2D(img.astype(np.float64))
-t = time.perf_counter()
+t, c = time.perf_counter(), time.process_time()
 labels = segptcls.process(sig, params)
 res["segment_s"] = time.perf_counter() - t
+res["segment_cpu_s"] = time.process_time() - c
 res["segment_n"] = int(len(np.unique(labels)) - 1)
 sub = hs.signals.Signal2D(img[:crop, :crop].astype(np.float64))
 sub.axes_manager[0].scale = sub.axes_manager[1].scale = 1.0
@@ -86,62 +100,165 @@ def _ensure_particlespy() -> tuple[Path | None, str]:
     return py, "installed particlespy into bench/out/particlespy-venv"
 
 
-def _threshold_labels(image, seg_params):
-    """Smoothing, Otsu, polarity, holes filled, 8-connected labels (as segment_lowres)."""
-    from scipy import ndimage as ndi
-    from skimage.filters import threshold_otsu
-    from skimage.measure import label
+def _classify_regionprops_loop(m):
+    """Baseline classification: one Python iteration per ``regionprops`` region.
 
-    sm = ndi.gaussian_filter(image.astype(np.float32), seg_params["smoothing_sigma_px"], mode="nearest")
-    if seg_params["polarity"] == "bright":
-        sm = -sm
-    fg = sm < threshold_otsu(sm, nbins=256)
-    fg = ndi.binary_fill_holes(fg)
-    return label(fg, connectivity=2)
-
-
-def regionprops_loop(image, pixel_size_nm, seg_params, kappa):
-    """Baseline (a): same threshold, then a per-particle loop over regionprops.
-
-    Outputs per region: label, region image, centroid, area; for regions inside the image and
-    at least ``min_area_nm2`` large, the radius function (one call per particle).
+    ``m`` holds the keyword arguments of ``segmentation._measure`` (labels, images, levels
+    and thresholds). Each region is measured on its own crop with the per-component
+    functions, in the frame ``segmentation._measure`` documents (bounding box padded by
+    1 + gap), and gets a ``ParticleRecord`` built by the same rules.
     """
+    from scipy import ndimage as ndi
+    from skimage.measure import regionprops
+    from stereotwin import segmentation as S
+
+    labels, img, work, bg_map = m["labels"], m["img"], m["work"], m["bg_map"]
+    px = m["pixel_size_nm"]
+    h, w = labels.shape
+    gap_px = m["neighbour_gap_px"]
+    gap = int(math.ceil(gap_px))
+    if gap > 0:
+        yy, xx = np.mgrid[-gap:gap + 1, -gap:gap + 1]
+        gap_struct = (yy ** 2 + xx ** 2) <= gap_px ** 2
+    records = []
+    for reg in regionprops(labels):
+        pid = reg.label
+        r0, c0, r1, c1 = reg.bbox
+        pr0, pc0 = max(r0 - 1 - gap, 0), max(c0 - 1 - gap, 0)
+        pr1, pc1 = min(r1 + 1 + gap, h), min(c1 + 1 + gap, w)
+        lab = labels[pr0:pr1, pc0:pc1]
+        mk = lab == pid
+        rr, cc = np.nonzero(mk)
+        area = int(reg.area)
+        cen = np.array([rr.mean(), cc.mean()])
+        touches = r0 == 0 or c0 == 0 or r1 == h or c1 == w
+        mean_int = float(img[pr0:pr1, pc0:pc1][mk].mean())
+        solidity = min(1.0, area / S._convex_lattice_count(reg.image)) if area > 2 else 1.0
+        # the region's own distance transform (padded region image)
+        dist = ndi.distance_transform_edt(np.pad(reg.image, 1))
+        dmax = float(dist.max())
+        hdepth = max(m["core_depth_min_px"], m["core_depth_frac"] * dmax)
+        n_cores = S._h_maxima_count(dist, hdepth)
+        star = S._star_defect(np.pad(mk, 1), cen + 1.0, m["star_rays"], 0.5)
+        misfit = math.nan
+        if m["thickness_model"] is not None:
+            misfit = S._thickness_misfit(
+                mk, ndi.distance_transform_edt(np.pad(mk, 1))[1:-1, 1:-1],
+                work[pr0:pr1, pc0:pc1], bg_map[pr0:pr1, pc0:pc1], m["thickness_model"])
+        near = None
+        if gap > 0:
+            others = lab[ndi.binary_dilation(mk, structure=gap_struct)]
+            if np.any((others != 0) & (others != pid)):
+                near = float(gap_px)
+        flags = []
+        if touches:
+            flags.append("border")
+        if area * px ** 2 < m["min_area_nm2"]:
+            flags.append("too_small")
+        touching = int(m["n_touch"][pid - 1])
+        tmax = m["thickness_misfit_max"]
+        if (solidity < m["solidity_min"] or n_cores >= 2 or near is not None or touching > 0
+                or (tmax is not None and misfit > tmax)):
+            flags.append("agglomerate")
+        if star > m["star_tolerance_px"]:
+            flags.append("not_star_shaped")
+        reason = flags[0] if flags else None
+        a_nm2 = area * px ** 2
+        records.append(S.ParticleRecord(
+            id=pid, accepted=reason is None, reason=reason, auto_accepted=reason is None,
+            auto_reason=reason, overridden=False, flags=tuple(flags),
+            centroid_px=(float(cen[0] + pr0), float(cen[1] + pc0)), area_px=area,
+            area_nm2=float(a_nm2), equivalent_radius_nm=float(math.sqrt(a_nm2 / math.pi)),
+            bbox=(int(r0), int(c0), int(r1), int(c1)), touches_border=bool(touches),
+            solidity=float(solidity), n_cores=int(n_cores), core_depth_px=float(hdepth),
+            max_distance_px=dmax, star_defect_px=float(star), neighbour_gap_px=near,
+            touching_components=touching, thickness_misfit=float(misfit),
+            mean_intensity=mean_int,
+        ))
+    return records
+
+
+def _radius_loop(labels, records, kappa):
+    """Baseline radius functions: one ``radial.radius_function`` call per accepted region."""
     from skimage.measure import regionprops
     from stereotwin.radial import radius_function
 
-    lab = _threshold_labels(image, seg_params)
-    h, w = lab.shape
-    out = []
-    for reg in regionprops(lab):
-        r0, c0, r1, c1 = reg.bbox
-        border = r0 == 0 or c0 == 0 or r1 == h or c1 == w
-        keep = (not border) and reg.area * pixel_size_nm ** 2 >= seg_params["min_area_nm2"]
-        rec = {"label": reg.label, "image": reg.image, "centroid": reg.centroid,
-               "area": reg.area, "bbox": reg.bbox, "accepted": keep}
-        if keep:
-            im = np.pad(reg.image, 1)
-            cen = (reg.centroid[0] - r0 + 1, reg.centroid[1] - c0 + 1)
-            rec["radii"] = radius_function(im, kappa=kappa, centre=cen)
-        out.append(rec)
-    return lab, out
+    accepted = {r.id for r in records if r.accepted}
+    out = {}
+    for reg in regionprops(labels):
+        if reg.label not in accepted:
+            continue
+        r0, c0 = reg.bbox[:2]
+        im = np.pad(reg.image, 1)
+        cen = (reg.centroid[0] - r0 + 1, reg.centroid[1] - c0 + 1)
+        out[reg.label] = radius_function(im, kappa=kappa, centre=cen)
+    return out
 
 
-def vectorised_same_outputs(image, pixel_size_nm, seg_params, kappa):
-    """The outputs of (a), StereoTwin-style: find_objects + one vectorised radius call."""
-    from scipy import ndimage as ndi
+class _Clock:
+    """Wall-clock (perf_counter) and CPU (process_time) seconds of consecutive stages."""
+
+    def __init__(self):
+        self.wall, self.cpu = {}, {}
+        self._w, self._c = time.perf_counter(), time.process_time()
+
+    def lap(self, name):
+        w, c = time.perf_counter(), time.process_time()
+        self.wall[name], self.cpu[name] = w - self._w, c - self._c
+        self._w, self._c = w, c
+
+
+def run_stereotwin(image, ps, kappa, kw):
+    """segment_lowres (= _prepare, _measure, _finish) + radius_functions, timed by stage."""
+    from stereotwin import segmentation as S
     from stereotwin.radial import radius_functions
 
-    lab = _threshold_labels(image, seg_params)
-    h, w = lab.shape
-    slices = ndi.find_objects(lab)
-    images = [lab[sl] == k + 1 for k, sl in enumerate(slices)]
-    r0 = np.array([sl[0].start for sl in slices]); r1 = np.array([sl[0].stop for sl in slices])
-    c0 = np.array([sl[1].start for sl in slices]); c1 = np.array([sl[1].stop for sl in slices])
-    area = np.bincount(lab.ravel(), minlength=len(slices) + 1)[1:]
-    keep = (r0 > 0) & (c0 > 0) & (r1 < h) & (c1 < w) & (area * pixel_size_nm ** 2 >= seg_params["min_area_nm2"])
-    ids = np.flatnonzero(keep) + 1
-    rs = radius_functions(lab, ids=ids, kappa=kappa)  # centres of mass = centroids
-    return lab, images, rs
+    clock = _Clock()
+    prep = S._prepare(image, ps, **kw)
+    clock.lap("threshold+label")
+    seg = S._finish(prep, S._measure(**prep["measure"]))
+    clock.lap("classification")
+    rs = radius_functions(seg.labels, ids=seg.accepted_ids, kappa=kappa)
+    clock.lap("radius")
+    return seg, rs, clock
+
+
+def run_loop(image, ps, kappa, kw):
+    """Baseline (a): the same whole-image stages, then per-region loops."""
+    from stereotwin import segmentation as S
+
+    clock = _Clock()
+    prep = S._prepare(image, ps, **kw)
+    clock.lap("threshold+label")
+    recs = _classify_regionprops_loop(prep["measure"])
+    clock.lap("classification")
+    radii = _radius_loop(prep["labels"], recs, kappa)
+    clock.lap("radius")
+    return prep["labels"], recs, radii, clock
+
+
+def _compare(seg, rs, lab_b, recs, radii):
+    """Agreement of (a) with StereoTwin: labels, decisions, fields, radius functions."""
+    same_labels = bool(np.array_equal(lab_b, seg.labels))
+    dec = [(p.accepted, p.reason, p.flags) for p in seg.particles]
+    dec_b = [(p.accepted, p.reason, p.flags) for p in recs]
+    n_diff = sum(a != b for a, b in zip(dec, dec_b)) + abs(len(dec) - len(dec_b))
+    worst = 0.0
+    exact = ("area_px", "bbox", "n_cores", "star_defect_px", "max_distance_px", "centroid_px",
+             "touching_components", "neighbour_gap_px")
+    n_exact_diff = 0
+    for p, q in zip(seg.particles, recs):
+        for f in exact:
+            n_exact_diff += getattr(p, f) != getattr(q, f)
+        for f in ("solidity", "thickness_misfit", "mean_intensity"):
+            a, b = getattr(p, f), getattr(q, f)
+            if not (math.isnan(a) and math.isnan(b)):
+                worst = max(worst, abs(a - b) / max(abs(b), 1e-300))
+    rows = {int(i): k for k, i in enumerate(rs.ids)}
+    rerr = max((float(np.abs(r - rs.radii_px[rows[i]]).max()) for i, r in radii.items()),
+               default=float("nan"))
+    same_set = set(radii) == set(rows)
+    return same_labels, n_diff, n_exact_diff, worst, rerr, same_set
 
 
 def main(argv=None) -> int:
@@ -150,11 +267,11 @@ def main(argv=None) -> int:
     ap.add_argument("--particles", type=int, default=1000)
     ap.add_argument("--seed", type=int, default=7)
     ap.add_argument("--kappa", type=int, default=1024)
+    ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--crop", type=int, default=1024, help="ParticleSpy particle_analysis crop side")
     ap.add_argument("--no-particlespy", action="store_true")
     args = ap.parse_args(argv)
 
-    from stereotwin.radial import radius_functions
     from stereotwin.segmentation import segment_lowres
     from stereotwin.synthetic import render_lowres_scene
 
@@ -164,44 +281,39 @@ def main(argv=None) -> int:
     image = np.asarray(scene.image)
     ps = float(scene.pixel_size_nm)
     print(f"scene: {image.shape[0]} x {image.shape[1]} px, {len(scene.particles)} particles, "
-          f"{ps} nm/px (rendered in {t_render:.1f} s)")
+          f"{ps} nm/px (rendered in {t_render:.1f} s); load average {os.getloadavg()[0]:.1f} "
+          f"on {os.cpu_count()} cores")
+
+    # segment_lowres' defaults, as the keyword arguments of the private stages
+    kw = dict(smoothing_sigma_px=1.0, background_sigma_nm=None, polarity="auto",
+              min_area_nm2=20.0, solidity_min=0.90, core_depth_frac=0.0, core_depth_min_px=0.75,
+              star_tolerance_px=1.5, star_rays=256, neighbour_gap_px=2.0, edge="otsu",
+              local_k_sigma=5.0, touch_k_sigma=3.0, local_background_nm=50.0,
+              thickness_model="auto", thickness_misfit_max=0.16, connectivity=2, fill_holes=True)
 
     # warm-up on a 512 x 512 crop (imports, first-call allocations) for both methods
-    warm = image[:512, :512]
-    _ws = segment_lowres(warm, ps)
-    if _ws.accepted_ids:
-        radius_functions(_ws.labels, ids=_ws.accepted_ids, kappa=args.kappa)
-    regionprops_loop(warm, ps, dict(_ws.parameters), args.kappa)
-    vectorised_same_outputs(warm, ps, dict(_ws.parameters), args.kappa)
+    warm = np.ascontiguousarray(image[:512, :512])
+    run_stereotwin(warm, ps, args.kappa, kw)
+    run_loop(warm, ps, args.kappa, kw)
 
-    # --- StereoTwin
-    t0 = time.perf_counter()
-    seg = segment_lowres(image, ps)
-    t1 = time.perf_counter()
-    rs = radius_functions(seg.labels, ids=seg.accepted_ids, kappa=args.kappa)
-    t2 = time.perf_counter()
-    n_comp = len(seg.particles)
-    n_acc = len(seg.accepted_ids)
-    ours = t2 - t0
-    print(f"StereoTwin: {n_comp} components, {n_acc} accepted; segment {t1 - t0:.2f} s, "
-          f"radius functions {t2 - t1:.2f} s")
+    ours_runs, loop_runs = [], []
+    for _ in range(max(1, args.repeats)):
+        seg, rs, c_ours = run_stereotwin(image, ps, args.kappa, kw)
+        ours_runs.append(c_ours)
+        lab_b, recs, radii, c_loop = run_loop(image, ps, args.kappa, kw)
+        loop_runs.append(c_loop)
+    # the public function gives the same segmentation as its stages
+    pub = segment_lowres(image, ps)
+    assert np.array_equal(pub.labels, seg.labels) and pub.to_records() == seg.to_records()
 
-    # --- (a) regionprops loop, and the same outputs vectorised
-    p = dict(seg.parameters)
-    t0 = time.perf_counter()
-    lab_b, recs = regionprops_loop(image, ps, p, args.kappa)
-    base = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    lab_v, _imgs, rs_v = vectorised_same_outputs(image, ps, p, args.kappa)
-    vec = time.perf_counter() - t0
-    n_b_acc = sum(r["accepted"] for r in recs)
-    same_labels = bool(np.array_equal(lab_b, seg.labels))
-    rows_v = {int(i): k for k, i in enumerate(rs_v.ids)}
-    kept = [r for r in recs if r["accepted"]]
-    err = max((float(np.abs(r["radii"] - rs_v.radii_px[rows_v[r["label"]]]).max()) for r in kept), default=float("nan"))
-    print(f"(a) regionprops loop: {len(recs)} regions, {n_b_acc} with radius functions, "
-          f"{base:.2f} s; vectorised same outputs {vec:.2f} s; labels equal to segment_lowres': "
-          f"{same_labels}; max |radius difference| loop vs vectorised: {err:.2e} px")
+    n_comp, n_acc = len(seg.particles), len(seg.accepted_ids)
+    same_labels, n_diff, n_exact_diff, worst, rerr, same_set = _compare(seg, rs, lab_b, recs, radii)
+    print(f"StereoTwin: {n_comp} components, {n_acc} accepted")
+    print(f"(a) vs StereoTwin: labels equal {same_labels}; accept/reject/reason/flags differ for "
+          f"{n_diff} of {n_comp}; exact fields (area, bbox, centroid, cores, distance, star, "
+          f"touching, neighbour) differ {n_exact_diff} times; solidity / thickness misfit / "
+          f"mean intensity max rel. difference {worst:.1e}; same radius-function set {same_set}, "
+          f"max |radius difference| {rerr:.1e} px")
 
     # --- (b) ParticleSpy
     ps_res, ps_msg = None, "skipped (--no-particlespy)"
@@ -222,35 +334,55 @@ def main(argv=None) -> int:
                 ps_msg = "ParticleSpy run failed: " + (r.stderr.strip().splitlines() or ["?"])[-1]
     print(f"(b) ParticleSpy: {ps_msg}")
 
-    # --- table
+    def total(t):
+        return sum(t.values())
+
+    ours = min(ours_runs, key=lambda c: total(c.wall))
+    loop = min(loop_runs, key=lambda c: total(c.wall))
+    T_o, T_l = total(ours.wall), total(loop.wall)
     print()
-    print(f"{'method':<44}{'time [s]':>10}{'particles':>11}{'particles/s':>13}{'ratio':>9}")
+    print(f"{'method (wall-clock, fastest run)':<50}{'time [s]':>9}{'particles':>10}"
+          f"{'particles/s':>12}{'ratio':>8}")
 
-    def row(name, secs, n, ratio):
+    def row(name, secs, n, ratio=""):
         rate = n / secs if secs > 0 else float("inf")
-        print(f"{name:<44}{secs:>10.2f}{n:>11d}{rate:>13.0f}{ratio:>9}")
+        print(f"{name:<50}{secs:>9.2f}{n:>10d}{rate:>12.0f}{ratio:>8}")
 
-    row("StereoTwin segment + radius (accepted)", ours, n_acc, "1.0x")
-    row("(a) regionprops per-particle loop", base, n_b_acc, f"{base / ours:.1f}x")
-    row("    same outputs, vectorised (find_objects)", vec, len(rs_v), f"{vec / ours:.1f}x")
-    print(f"    like for like (label, region image, centroid, radius function): "
-          f"loop / vectorised = {base / vec:.1f}x")
+    row("StereoTwin segment_lowres + radius_functions", T_o, n_acc, "1.0x")
+    row("(a) regionprops per-particle loop, same outputs", T_l, n_acc, f"{T_l / T_o:.1f}x")
     if ps_res is not None:
         s = ps_res["segment_s"]
-        row("(b) ParticleSpy segptcls.process (whole)", s, ps_res["segment_n"],
-            f"{s / ours:.1f}x")
+        T_seg = ours.wall["threshold+label"] + ours.wall["classification"]
+        row("(b) ParticleSpy segptcls.process (whole image)", s, ps_res["segment_n"],
+            f"{s / T_seg:.1f}x")
+        C_seg = ours.cpu["threshold+label"] + ours.cpu["classification"]
+        print(f"    (ratio against StereoTwin's segment_lowres alone, {T_seg:.2f} s; CPU time: "
+              f"ParticleSpy {ps_res['segment_cpu_s']:.2f} s, StereoTwin {C_seg:.2f} s, "
+              f"ratio {ps_res['segment_cpu_s'] / C_seg:.1f}x)")
         a = ps_res["analysis_s"]
         n = max(ps_res["analysis_n"], 1)
         est = a / n * n_comp
-        row(f"(b) ParticleSpy particle_analysis {args.crop}^2", a, ps_res["analysis_n"], "")
-        print(f"    ParticleSpy per-particle analysis extrapolated to {n_comp} components: "
-              f"{est:.0f} s = {est / ours:.0f}x StereoTwin (import of hyperspy {ps_res['import_s']:.1f} s not counted)")
-    print("ratio = time of the method / time of StereoTwin (segment + radius functions)")
-    print("StereoTwin classifies every component (solidity, distance-transform cores, star")
-    print("shape, touching test, thickness test, local background); (a) computes only label,")
-    print("region image, centroid, area and the radius function; ParticleSpy's process() is")
-    print("threshold + clear_border + remove_small_objects only.")
-    return 0
+        row(f"(b) ParticleSpy particle_analysis {args.crop}^2 crop", a, ps_res["analysis_n"])
+        print(f"    extrapolated to {n_comp} components: {est:.0f} s = {est / T_o:.0f}x StereoTwin "
+              f"(hyperspy import {ps_res['import_s']:.1f} s not counted)")
+    print()
+    print(f"{'breakdown (s)':<30}{'StereoTwin':>11}{'(a) loop':>10}{'ratio':>7}"
+          f"{'| CPU: ours':>12}{'(a)':>7}{'ratio':>7}")
+    for k in ("threshold+label", "classification", "radius"):
+        print(f"  {k:<28}{ours.wall[k]:>11.2f}{loop.wall[k]:>10.2f}{loop.wall[k] / ours.wall[k]:>6.1f}x"
+              f"{ours.cpu[k]:>12.2f}{loop.cpu[k]:>7.2f}{loop.cpu[k] / ours.cpu[k]:>6.1f}x")
+    Co, Cl = total(ours.cpu), total(loop.cpu)
+    print(f"  {'total':<28}{T_o:>11.2f}{T_l:>10.2f}{T_l / T_o:>6.1f}x{Co:>12.2f}{Cl:>7.2f}{Cl / Co:>6.1f}x")
+    print("threshold+label = the same code for both (smoothing, Otsu, polarity, local background,")
+    print("holes, labels, touching test); classification = solidity, distance-transform cores,")
+    print("star shape, neighbour ring, thickness fit, records; radius = kappa "
+          f"{args.kappa} radius functions of the {n_acc} accepted particles. CPU = process time.")
+    print("all runs, total wall s (CPU s): StereoTwin "
+          + ", ".join(f"{total(c.wall):.2f} ({total(c.cpu):.2f})" for c in ours_runs)
+          + "; (a) " + ", ".join(f"{total(c.wall):.2f} ({total(c.cpu):.2f})" for c in loop_runs))
+    print("ratio = time of the method / time of StereoTwin (> 1: StereoTwin is faster)")
+    ok = same_labels and n_diff == 0 and n_exact_diff == 0 and same_set and rerr < 1e-9
+    return 0 if ok else 1
 
 
 if __name__ == "__main__":

@@ -400,3 +400,165 @@ def test_highres_union_of_balls_sphere_radius():
     # edge-accurate option: area 0.96-0.97 of the silhouette; Otsu (paper default) 0.73-0.78
     assert all(abs(a - 1) < 0.06 for a in area_local), area_local
     assert all(a < 0.85 for a in area_otsu), area_otsu
+
+
+# --------------------------------------------------------------------------- vectorised = per component
+
+
+def _reference_records(m):
+    """Per-component measures of ``segmentation._measure``'s inputs, one component at a time.
+
+    The definitions (crop = bounding box padded by 1 + gap, the component's own distance
+    transform, ``_convex_lattice_count``, ``_h_maxima_count``, ``_star_defect``,
+    ``_thickness_misfit``, a dilated neighbour ring), as the module computed them before the
+    classification was vectorised over components.
+    """
+    import math
+
+    from stereotwin import segmentation as S
+
+    labels = m["labels"]
+    h, w = labels.shape
+    gap_px = m["neighbour_gap_px"]
+    gap = int(math.ceil(gap_px))
+    if gap > 0:
+        yy, xx = np.mgrid[-gap:gap + 1, -gap:gap + 1]
+        gap_struct = (yy ** 2 + xx ** 2) <= gap_px ** 2
+    out = {}
+    for k, sl in enumerate(ndi.find_objects(labels)):
+        if sl is None:
+            continue
+        pid = k + 1
+        r0, r1, c0, c1 = sl[0].start, sl[0].stop, sl[1].start, sl[1].stop
+        pr0, pc0 = max(r0 - 1 - gap, 0), max(c0 - 1 - gap, 0)
+        pr1, pc1 = min(r1 + 1 + gap, h), min(c1 + 1 + gap, w)
+        lab = labels[pr0:pr1, pc0:pc1]
+        mk = lab == pid
+        mp = np.pad(mk, 1)
+        rr, cc = np.nonzero(mk)
+        cen = np.array([rr.mean(), cc.mean()])
+        dist = ndi.distance_transform_edt(mp)
+        hdepth = max(m["core_depth_min_px"], m["core_depth_frac"] * float(dist.max()))
+        rec = dict(
+            area_px=int(rr.size),
+            centroid_px=(float(cen[0] + pr0), float(cen[1] + pc0)),
+            solidity=min(1.0, rr.size / S._convex_lattice_count(mk)) if rr.size > 2 else 1.0,
+            max_distance_px=float(dist.max()),
+            n_cores=S._h_maxima_count(dist, hdepth),
+            star_defect_px=S._star_defect(mp, cen + 1.0, m["star_rays"], 0.5),
+            thickness_misfit=math.nan,
+            near=False,
+        )
+        if m["thickness_model"] is not None:
+            rec["thickness_misfit"] = S._thickness_misfit(
+                mk, dist[1:-1, 1:-1], m["work"][pr0:pr1, pc0:pc1], m["bg_map"][pr0:pr1, pc0:pc1],
+                m["thickness_model"])
+        if gap > 0:
+            others = lab[ndi.binary_dilation(mk, structure=gap_struct)]
+            rec["near"] = bool(np.any((others != 0) & (others != pid)))
+        out[pid] = rec
+    return out
+
+
+def _assert_matches_reference(records, ref):
+    assert [p.id for p in records] == sorted(ref)
+    for p in records:
+        r = ref[p.id]
+        # exact: integer counts, distances (square roots of integers), the same float
+        # operations for the centroid and the rays
+        assert p.area_px == r["area_px"], p.id
+        assert p.centroid_px == r["centroid_px"], p.id
+        assert p.max_distance_px == r["max_distance_px"], p.id
+        assert p.n_cores == r["n_cores"], p.id
+        assert p.star_defect_px == r["star_defect_px"], p.id
+        assert (p.neighbour_gap_px is not None) == r["near"], p.id
+        # solidity: hull area exact (half-integers) here, Qhull's in the reference, perimeter
+        # summed in another order: rounding only (measured <= 6e-16 relative)
+        assert p.solidity == pytest.approx(r["solidity"], rel=1e-12, abs=0), p.id
+        # thickness fit: the same normal equations summed in another order; the residual is
+        # summed per pixel, so only rounding differs (measured <= 7e-15 relative)
+        if np.isnan(r["thickness_misfit"]):
+            assert np.isnan(p.thickness_misfit), p.id
+        else:
+            assert p.thickness_misfit == pytest.approx(r["thickness_misfit"], rel=1e-9), p.id
+
+
+def _prepared(image, **kw):
+    from stereotwin import segmentation as S
+
+    args = dict(smoothing_sigma_px=1.0, background_sigma_nm=None, polarity="auto",
+                min_area_nm2=20.0, solidity_min=0.90, core_depth_frac=0.0, core_depth_min_px=0.75,
+                star_tolerance_px=1.5, star_rays=256, neighbour_gap_px=2.0, edge="otsu",
+                local_k_sigma=5.0, touch_k_sigma=3.0, local_background_nm=50.0,
+                thickness_model="auto", thickness_misfit_max=0.16, connectivity=2, fill_holes=True)
+    args.update(kw)
+    return S._prepare(image, PX_LR, **args)
+
+
+def test_vectorised_classification_matches_per_component(drawn, lowres_scene):
+    from stereotwin import segmentation as S
+
+    for image, kw in [(drawn[0], dict(min_area_nm2=10.0)), (lowres_scene.image, {}),
+                      (lowres_scene.image[:700, :900], dict(edge="local", core_depth_frac=0.2))]:
+        prep = _prepared(image, **kw)
+        records = S._measure(**prep["measure"])
+        _assert_matches_reference(records, _reference_records(prep["measure"]))
+        # and the public function returns exactly these records
+        seg = segment_lowres(image, PX_LR, **kw)
+        assert seg.to_records() == [p.to_dict() for p in records]
+
+
+def test_vectorised_measures_on_awkward_shapes():
+    """Lines, single pixels, diagonals, rings, a C, neighbours 1-2 px apart, border contact."""
+    from stereotwin import segmentation as S
+
+    lab = np.zeros((90, 120), dtype=np.int32)
+    shapes = []
+    s = np.zeros_like(lab, dtype=bool); s[5, 5:30] = True; shapes.append(s)           # row
+    s = np.zeros_like(lab, dtype=bool); s[10:40, 3] = True; shapes.append(s)          # column
+    s = np.zeros_like(lab, dtype=bool); s[np.arange(12, 32), np.arange(10, 30)] = True
+    shapes.append(s)                                                                   # diagonal
+    s = np.zeros_like(lab, dtype=bool); s[50, 50] = True; shapes.append(s)            # one pixel
+    s = np.zeros_like(lab, dtype=bool); s[60, 40:42] = True; shapes.append(s)         # two pixels
+    yy, xx = np.mgrid[:90, :120]
+    rr = np.hypot(yy - 30, xx - 80)
+    shapes.append((rr >= 6) & (rr <= 12))                                              # ring
+    ang = np.arctan2(yy - 65, xx - 85)
+    rc = np.hypot(yy - 65, xx - 85)
+    shapes.append((rc >= 8) & (rc <= 16) & (np.abs(ang) > 0.8))                       # C
+    shapes.append(np.hypot(yy - 75, xx - 20) <= 7)                                     # disc ...
+    shapes.append(np.hypot(yy - 75, xx - 37.5) <= 9)                                   # ... 2 px away
+    shapes.append((np.hypot(yy - 88, xx - 60) <= 6))                                   # cut by border
+    shapes.append((np.abs(yy - 45) <= 4) & (np.abs(xx - 110) <= 12))                   # box at edge
+    for k, s in enumerate(shapes):
+        lab[s & (lab == 0)] = k + 1
+    lab = ndi.label(lab > 0, structure=np.ones((3, 3)))[0].astype(np.int32)
+    n = int(lab.max())
+    img = np.where(lab > 0, 600.0, 1000.0).astype(np.float32)
+    m = dict(labels=lab, img=img, pixel_size_nm=PX_LR, params={}, n_touch=np.zeros(n, np.int64),
+             work=img, bg_map=np.full(img.shape, 1000.0, np.float32), thickness_model="beer_lambert",
+             thickness_misfit_max=0.16, min_area_nm2=0.0, solidity_min=0.9, core_depth_frac=0.0,
+             core_depth_min_px=0.75, star_tolerance_px=1.5, star_rays=256, neighbour_gap_px=2.0)
+    records = S._measure(**m)
+    ref = _reference_records(m)
+    _assert_matches_reference(records, ref)
+    # the shapes exercise what they are meant to: flat hulls, a star defect, neighbours
+    assert sum(p.solidity == 1.0 and p.area_px <= 30 for p in records) >= 4
+    assert max(p.star_defect_px for p in records if np.isfinite(p.star_defect_px)) > 1.5
+    assert sum(p.neighbour_gap_px is not None for p in records) >= 2
+    # deeper cores (highres setting: h = max(2, 0.2 dmax)) on the same shapes
+    m2 = dict(m, core_depth_frac=0.2, core_depth_min_px=2.0, neighbour_gap_px=0.0)
+    _assert_matches_reference(S._measure(**m2), _reference_records(m2))
+
+
+def test_upsample_linear_is_zoom():
+    from stereotwin.segmentation import _upsample_linear
+
+    rng = np.random.default_rng(5)
+    for hb, wb, block, h, w in [(7, 5, 4, 27, 18), (1, 3, 5, 5, 15), (4, 1, 3, 12, 3), (6, 6, 18, 100, 97)]:
+        small = rng.random((hb, wb)) * 1000
+        ref = ndi.zoom(small, block, order=1, mode="nearest", grid_mode=True)[:h, :w]
+        got = _upsample_linear(small, block, h, w)
+        assert got.dtype == np.float32 and got.shape == (h, w)
+        # the same linear interpolation; float32 output (rel. 6e-8)
+        np.testing.assert_allclose(got, ref, rtol=2e-7)
