@@ -1,0 +1,341 @@
+"""Benchmarks of stereotwin.twins; every figure is a ratio against a baseline of the same run.
+
+1. Closing ``c_delta`` by Euclidean distance transforms vs
+   ``scipy.ndimage.binary_closing`` with a digital ball (delta = 2 nm, 0.2 nm
+   voxels, a ~10 nm packing; the results are checked to be identical with the
+   adjunct erosion, which is the closing by the closed digital ball).
+2. One packing iteration (tree-based nearest neighbour, vectorised Jacobi step)
+   vs the same step with a brute-force all-pairs nearest-neighbour search, on
+   the 30 nm hull at 0.102 nm (n ~ 840 spheres).
+3. Wall time and peak memory (``ru_maxrss`` of a fresh subprocess) of one full
+   twin (voxelise, pack 10,000 iterations, close, descriptors, mesh + GLB) of a
+   30 nm and a 60 nm particle at 0.102 nm, against the budgets (3.6 s for
+   30 nm, 4 GB for 60 nm), with the time per stage.
+4. ``--equivalence``: the stall-based stopping rule against the paper's
+   10,000-iteration cap on the same hulls and initial points (descriptor
+   differences relative to the spread between packing seeds).
+
+Usage: ``python bench/bench_twins.py [--quick] [--equivalence] [--out bench/out]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from stereotwin.twins.closing import close_voxels, rasterize_balls  # noqa: E402
+from stereotwin.twins.packing import _Geometry, hull_distance_vox, pack_spheres  # noqa: E402
+from stereotwin.twins.voxels import voxelize_hull  # noqa: E402
+
+R_SPHERE_NM = 1.6  # READING item 7
+DELTA_NM = 1.0
+BUDGET_30_S = 3.6
+BUDGET_60_BYTES = 4 * 1024**3
+
+
+def particle_radius_fn(diameter_nm: float):
+    """A smooth, non-convex star-shaped particle of the given mean diameter (nm)."""
+    r0 = diameter_nm / 2.0
+
+    def fn(d):
+        x, y, z = d[..., 0], d[..., 1], d[..., 2]
+        return r0 * (1.0 + 0.15 * (x * x - y * y) + 0.3 * x * y * z + 0.05 * z)
+
+    return fn
+
+
+def timed(fn, repeat=1):
+    best = np.inf
+    out = None
+    for _ in range(repeat):
+        t = time.perf_counter()
+        out = fn()
+        best = min(best, time.perf_counter() - t)
+    return best, out
+
+
+# --------------------------------------------------------------------------------------
+def bench_closing(quick: bool) -> dict:
+    from scipy import ndimage
+
+    v = 0.2
+    delta = 2.0
+    rng = np.random.default_rng(0)
+    d_nm = 8.0 if quick else 10.0
+    vox, origin = voxelize_hull(particle_radius_fn(d_nm), voxel_size_nm=v)
+    pk = pack_spheres(vox, voxel_size_nm=v, r_sphere_nm=R_SPHERE_NM, origin_nm=origin,
+                      seed=rng.integers(1 << 31), max_iterations=200)
+    pad = int(np.ceil(delta / v)) + 2
+    shape = tuple(s + 2 * pad for s in vox.shape)
+    b = rasterize_balls((pk.centres_nm - origin) / v + pad, R_SPHERE_NM / v, shape)
+    k = int(np.floor(delta / v))
+    zz, yy, xx = np.mgrid[-k:k + 1, -k:k + 1, -k:k + 1]
+    ball = zz**2 + yy**2 + xx**2 <= (delta / v) ** 2 + 1e-9
+    t_dt, c_dt = timed(lambda: close_voxels(b, delta, voxel_size_nm=v, erosion="adjunct"), 3)
+    t_paper, c_paper = timed(lambda: close_voxels(b, delta, voxel_size_nm=v), 3)
+    t_sp, c_sp = timed(lambda: ndimage.binary_closing(np.pad(b, k + 1), structure=ball)
+                       [k + 1:-k - 1, k + 1:-k - 1, k + 1:-k - 1], 1)
+    return {
+        "grid": list(shape), "voxel_size_nm": v, "delta_nm": delta, "ball_elements": int(ball.sum()),
+        "edt_closing_s": t_dt, "edt_closing_paper_s": t_paper, "scipy_binary_closing_s": t_sp,
+        "speedup": t_sp / t_dt, "identical_to_scipy": bool(np.array_equal(c_dt, c_sp)),
+        "paper_vs_adjunct_voxels": int(np.count_nonzero(c_paper ^ c_dt)),
+    }
+
+
+# --------------------------------------------------------------------------------------
+def _brute_force_iteration(P, geo, r):
+    """One Jacobi step with an all-pairs nearest-neighbour search (the baseline)."""
+    n = P.shape[0]
+    sq = np.einsum("ij,ij->i", P, P)
+    d2 = sq[:, None] + sq[None, :] - 2.0 * P @ P.T
+    np.fill_diagonal(d2, np.inf)
+    nn = np.argmin(d2, axis=1)
+    nnd = np.sqrt(np.maximum(d2[np.arange(n), nn], 0.0))
+    flat, idx = geo.flat_index(P)
+    d = geo.dist_flat[flat]
+    cand = np.flatnonzero(d < r + 1.0)
+    step = np.zeros_like(P)
+    near = np.zeros(n, bool)
+    if cand.size:
+        x = geo.nearest_outside(flat[cand], idx[cand])
+        px = P[cand] - x
+        close = np.einsum("ij,ij->i", px, px) < r * r
+        near[cand[close]] = True
+        step[cand[close]] = 0.5 * px[close]
+    push = (nnd < 2 * r) & ~near
+    step[push] = 0.25 * (P[push] - P[nn[push]])
+    newp = P + step
+    ok = geo.inside(newp)
+    P[ok] = newp[ok]
+    return P
+
+
+def bench_packing_iteration(quick: bool) -> dict:
+    v = 0.102
+    vox, origin = voxelize_hull(particle_radius_fn(30.0), voxel_size_nm=v)
+    dist = hull_distance_vox(vox)
+    its = 100 if quick else 400
+    # the jammed state: start both from a packing after 200 iterations
+    pk = pack_spheres(vox, voxel_size_nm=v, r_sphere_nm=R_SPHERE_NM, origin_nm=origin, seed=1,
+                      max_iterations=200, distance_vox=dist)
+    t0 = time.perf_counter()
+    pack_spheres(vox, voxel_size_nm=v, r_sphere_nm=R_SPHERE_NM, origin_nm=origin, seed=1,
+                 max_iterations=0, distance_vox=dist)
+    setup = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    pack_spheres(vox, voxel_size_nm=v, r_sphere_nm=R_SPHERE_NM, origin_nm=origin, seed=1,
+                 max_iterations=its, distance_vox=dist)
+    per_tree = (time.perf_counter() - t0 - setup) / its
+    geo = _Geometry(vox, dist, "gradient", -origin / v)
+    P = (pk.centres_nm - origin) / v
+    r = R_SPHERE_NM / v
+    nb = max(10, its // 10)
+    t0 = time.perf_counter()
+    for _ in range(nb):
+        P = _brute_force_iteration(P, geo, r)
+    per_brute = (time.perf_counter() - t0) / nb
+    return {"n_spheres": pk.n_spheres, "iterations_timed": its,
+            "tree_iteration_ms": 1e3 * per_tree, "brute_force_iteration_ms": 1e3 * per_brute,
+            "speedup": per_brute / per_tree,
+            "tree_10k_iterations_s": 1e4 * per_tree}
+
+
+# --------------------------------------------------------------------------------------
+def run_one_twin(diameter_nm: float, max_iterations: int, stop_on_stall: bool) -> dict:
+    """Child process: one full twin; prints JSON with timings and ru_maxrss."""
+    from stereotwin.twins.descriptors3d import describe_mesh
+    from stereotwin.twins.mesh import write_glb
+    from stereotwin.twins.twin import build_twin
+
+    t0 = time.perf_counter()
+    twin = build_twin(particle_radius_fn(diameter_nm), r_sphere_nm=R_SPHERE_NM,
+                      delta_nm=DELTA_NM, voxel_size_nm=0.102, seed=7,
+                      max_iterations=max_iterations, stop_on_stall=stop_on_stall)
+    t1 = time.perf_counter()
+    mesh = twin.mesh(triangle_budget=100_000)
+    with tempfile.TemporaryDirectory() as tmp:
+        write_glb(mesh, Path(tmp) / "twin.glb", {"descriptors": twin.descriptors})
+    t2 = time.perf_counter()
+    md = describe_mesh(mesh)
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024  # Linux: KiB
+    return {
+        "diameter_nm": diameter_nm, "voxels": int(np.prod(twin.voxels.shape)),
+        "n_spheres": twin.packing.n_spheres, "iterations": twin.packing.iterations,
+        "stopped": twin.packing.stopped, "guard_rejections": twin.packing.guard_rejections,
+        "moves": int(twin.packing.moved.sum()), "stages_s": {**twin.timings_s, "mesh_glb": t2 - t1},
+        "total_s": t2 - t0, "peak_rss_bytes": rss, "descriptors": twin.descriptors,
+        "mesh": {"triangles": int(len(mesh.faces)), **md},
+    }
+
+
+def bench_full_twin(diameter_nm: float, max_iterations: int, stop_on_stall: bool) -> dict:
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--twin", str(diameter_nm),
+           "--iterations", str(max_iterations)] + (["--stall"] if stop_on_stall else [])
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    res = subprocess.run(cmd, capture_output=True, text=True, env=env, check=True)
+    return json.loads(res.stdout.strip().splitlines()[-1])
+
+
+# --------------------------------------------------------------------------------------
+def bench_equivalence(n_hulls: int, n_seeds: int, diameter_nm: float, v: float) -> dict:
+    """Stall rule vs the paper's cap on the same hulls and initial points."""
+    from stereotwin.twins.closing import close_packing
+    from stereotwin.twins.descriptors3d import describe_voxels
+
+    keys = ("volume_nm3", "surface_area_nm2", "specific_surface_per_nm", "sphericity")
+    rows = []
+    t_cap = t_stall = 0.0
+    for h in range(n_hulls):
+        rng = np.random.default_rng(100 + h)
+        amp = rng.uniform(-0.15, 0.15, 3)
+
+        def fn(d, amp=amp):
+            x, y, z = d[..., 0], d[..., 1], d[..., 2]
+            return diameter_nm / 2 * (1 + amp[0] * (x * x - y * y) + amp[1] * 3 * x * y * z
+                                      + amp[2] * (z * z - 1 / 3))
+
+        vox, origin = voxelize_hull(fn, voxel_size_nm=v)
+        dist = hull_distance_vox(vox)
+        for s in range(n_seeds):
+            res = {}
+            for rule in ("cap", "stall"):
+                t0 = time.perf_counter()
+                pk = pack_spheres(vox, voxel_size_nm=v, r_sphere_nm=R_SPHERE_NM,
+                                  origin_nm=origin, seed=1000 * h + s, distance_vox=dist,
+                                  max_iterations=10_000, stop_on_stall=(rule == "stall"))
+                dt = time.perf_counter() - t0
+                if rule == "cap":
+                    t_cap += dt
+                else:
+                    t_stall += dt
+                closed, _ = close_packing(pk.centres_nm, R_SPHERE_NM, DELTA_NM, voxel_size_nm=v)
+                res[rule] = {**describe_voxels(closed, v), "iterations": pk.iterations}
+            rows.append({"hull": h, "seed": s, **res})
+    out = {"n_hulls": n_hulls, "n_seeds": n_seeds, "diameter_nm": diameter_nm,
+           "voxel_size_nm": v, "time_cap_s": t_cap, "time_stall_s": t_stall,
+           "speedup": t_cap / max(t_stall, 1e-9),
+           "stall_iterations": [r["stall"]["iterations"] for r in rows], "descriptors": {}}
+    for k in keys:
+        cap = np.array([[r["cap"][k] for r in rows if r["hull"] == h] for h in range(n_hulls)])
+        stall = np.array([[r["stall"][k] for r in rows if r["hull"] == h]
+                          for h in range(n_hulls)])
+        diff = stall - cap  # paired: same hull, same initial points
+        seed_sd = float(np.sqrt(np.mean(np.var(cap, axis=1, ddof=1)))) if n_seeds > 1 else None
+        out["descriptors"][k] = {
+            "mean_cap": float(cap.mean()), "mean_stall": float(stall.mean()),
+            "mean_paired_difference": float(diff.mean()),
+            "sd_paired_difference": float(diff.std(ddof=1)) if diff.size > 1 else None,
+            "sd_between_seeds": seed_sd,
+            "difference_over_seed_sd": (float(diff.mean()) / seed_sd) if seed_sd else None,
+        }
+    return out
+
+
+# --------------------------------------------------------------------------------------
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="smaller sizes, fewer repeats")
+    ap.add_argument("--equivalence", action="store_true", help="also the stall-rule check")
+    ap.add_argument("--skip-60", action="store_true", help="skip the 60 nm twin")
+    ap.add_argument("--out", default=str(ROOT / "bench" / "out"))
+    ap.add_argument("--twin", type=float, help=argparse.SUPPRESS)
+    ap.add_argument("--iterations", type=int, default=10_000, help=argparse.SUPPRESS)
+    ap.add_argument("--stall", action="store_true", help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args.twin:
+        print(json.dumps(run_one_twin(args.twin, args.iterations, args.stall)))
+        return 0
+
+    results = {"machine": {"cpus": os.cpu_count(), "load_average_start": os.getloadavg()}}
+    print("closing: distance transforms vs scipy binary_closing (delta = 2 nm) ...", flush=True)
+    results["closing"] = bench_closing(args.quick)
+    print("packing iteration: tree vs brute force ...", flush=True)
+    results["packing_iteration"] = bench_packing_iteration(args.quick)
+    print("full twin 30 nm ...", flush=True)
+    results["twin_30nm"] = bench_full_twin(30.0, 10_000, False)
+    results["twin_30nm_stall"] = bench_full_twin(30.0, 10_000, True)
+    if not args.skip_60:
+        print("full twin 60 nm ...", flush=True)
+        results["twin_60nm"] = bench_full_twin(60.0, 10_000, False)
+    if args.equivalence:
+        print("stall rule vs cap ...", flush=True)
+        results["stall_equivalence"] = bench_equivalence(
+            4 if args.quick else 6, 3, 16.0 if args.quick else 20.0, 0.102)
+
+    c, p = results["closing"], results["packing_iteration"]
+    t30 = results["twin_30nm"]
+    lines = [
+        "| figure | this | baseline | ratio |",
+        "|---|---|---|---|",
+        f"| closing delta=2 nm, {c['grid']} voxels of 0.2 nm | {c['edt_closing_s']:.2f} s (EDT) "
+        f"| {c['scipy_binary_closing_s']:.2f} s (binary_closing, {c['ball_elements']}-voxel ball) "
+        f"| {c['speedup']:.0f}x faster, identical={c['identical_to_scipy']} |",
+        f"| packing iteration, n={p['n_spheres']} | {p['tree_iteration_ms']:.2f} ms (cKDTree) "
+        f"| {p['brute_force_iteration_ms']:.2f} ms (all pairs) | {p['speedup']:.1f}x faster |",
+        f"| 30 nm twin, 10k iterations | {t30['total_s']:.1f} s | budget {BUDGET_30_S} s "
+        f"| {t30['total_s'] / BUDGET_30_S:.2f}x budget |",
+        f"| 30 nm twin, stall rule ({results['twin_30nm_stall']['iterations']} it.) "
+        f"| {results['twin_30nm_stall']['total_s']:.1f} s | budget {BUDGET_30_S} s "
+        f"| {results['twin_30nm_stall']['total_s'] / BUDGET_30_S:.2f}x budget |",
+        f"| 30 nm twin peak memory | {t30['peak_rss_bytes'] / 2**30:.2f} GiB | - | - |",
+    ]
+    if "twin_60nm" in results:
+        t60 = results["twin_60nm"]
+        lines += [
+            f"| 60 nm twin peak memory | {t60['peak_rss_bytes'] / 2**30:.2f} GiB | budget 4 GiB "
+            f"| {t60['peak_rss_bytes'] / BUDGET_60_BYTES:.2f}x budget |",
+            f"| 60 nm twin, 10k iterations | {t60['total_s']:.1f} s | - | - |",
+        ]
+    lines.append("")
+    for name in ("twin_30nm", "twin_30nm_stall", "twin_60nm"):
+        if name in results:
+            st = results[name]["stages_s"]
+            lines.append(f"{name} stages (s): " + ", ".join(f"{k} {v:.2f}" for k, v in st.items()))
+    if t30["total_s"] > BUDGET_30_S:
+        lines.append(f"30 nm budget missed by {t30['total_s'] - BUDGET_30_S:.1f} s "
+                     f"({100 * (t30['total_s'] / BUDGET_30_S - 1):.0f}%)")
+    if "twin_60nm" in results and results["twin_60nm"]["peak_rss_bytes"] > BUDGET_60_BYTES:
+        over = results["twin_60nm"]["peak_rss_bytes"] - BUDGET_60_BYTES
+        lines.append(f"60 nm memory budget missed by {over / 2**30:.2f} GiB")
+    if "stall_equivalence" in results:
+        e = results["stall_equivalence"]
+        lines.append(f"stall rule: {e['speedup']:.0f}x faster packing, iterations "
+                     f"{min(e['stall_iterations'])}-{max(e['stall_iterations'])}")
+        for k, d in e["descriptors"].items():
+            lines.append(f"  {k}: cap {d['mean_cap']:.4g}, stall {d['mean_stall']:.4g}, paired diff "
+                         f"{d['mean_paired_difference']:.3g} = {d['difference_over_seed_sd']:.2f} "
+                         f"seed-sd")
+    results["machine"]["load_average_end"] = os.getloadavg()
+    lines.append(f"load average (1, 5, 15 min) at start {results['machine']['load_average_start']}"
+                 f", at end {results['machine']['load_average_end']} on "
+                 f"{os.cpu_count()} CPUs (a shared machine: timings include contention)")
+    for name in ("twin_30nm", "twin_60nm"):
+        if name in results:
+            t = results[name]
+            lines.append(f"{name}: {t['n_spheres']} spheres, {t['iterations']} iterations "
+                         f"({t['stopped']}), guard rejections {t['guard_rejections']} of "
+                         f"{t['moves']} moves")
+    report = "\n".join(lines)
+    print(report)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "bench_twins.json").write_text(json.dumps(results, indent=1, default=float))
+    (out / "bench_twins.md").write_text(report + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,593 @@
+"""Calibration of the sphere packing model from high-resolution outlines (paper §2.4).
+
+1. **Sphere radius.** Each high-resolution mask is analysed by
+   :func:`stereotwin.outline.analyse_outline` (convex runs, least-squares
+   circles). The circle radii ``r_I`` of the runs of all images are pooled,
+   by default with their **median**; ``r_sphere_statistic="weighted_mean"`` is
+   the paper's ``sum_I r_I #I / sum_I #I``. Measured on true silhouettes of
+   closed packings with known ``r``: the weighted mean reads 6-30% high with
+   2-4% noise (long runs that follow the particle's curvature get large radii
+   and large weights), the median is within 1% with 0.5% noise
+   (:func:`measure_highres`). ``r_sphere_method="matched"`` can further
+   correct an estimator by matching it on the virtual projections.
+2. **Measured roughness.** ``gamma_O`` (``ew:roughness``) of each outline with
+   ``h = r_sphere`` (the pooled radius, in pixels of that image), averaged
+   over the images; the simulated outlines use the same ``h``.
+3. **Sphere count.** ``n = round(n_scale 3 V / (4 pi r^3))`` per hull (§2.4).
+4. **Closing magnitude.** Bisection of ``delta`` in ``[0, 20] nm``: at
+   ``delta = (delta_- + delta_+)/2`` the simulated roughness is compared with
+   the measured one; if it exceeds it, ``delta_- = delta``, else
+   ``delta_+ = delta``; stop when ``delta_+ - delta_- <= tolerance_nm``
+   (default half a voxel) and return the midpoint.
+
+Choices (READING item 9):
+
+* **Averaging.** A single projection's ``gamma_O`` is noisy (it varies more
+  between projection axes than between ``delta = 0`` and 0.5 nm, and single
+  curves are not monotone). The simulated roughness at each step is the mean
+  over ``n_hulls`` hull realisations x ``n_axes`` projection axes (default 4 x
+  3). Each hull is given a uniformly random rotation once; its axes are the
+  three coordinate axes of the rotated frame (three orthogonal, uniformly
+  oriented views from one closing: the closing commutes with rotations, so
+  the packing centres are rotated and the rotated packing is closed on the
+  lattice).
+* **Reuse.** The packing does not depend on ``delta``: each hull is packed
+  once, every bisection step only re-closes it.
+* **Virtual projection** at the high-resolution pixel size: the silhouette
+  of the closed voxels along an axis is exact at the voxel size and is
+  resampled (pixel-centre sampling) when the pixel size differs. The grid is
+  padded by ``delta`` (READING item 9) inside the closing.
+* Every step is recorded (:attr:`PackingParameters.bisection_trace`): ``delta``,
+  the mean and all individual ``gamma_O``, the bracket before and after.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from stereotwin.errors import ParameterError
+from stereotwin.twins.closing import close_packing
+from stereotwin.twins.packing import pack_spheres
+from stereotwin.twins.projection import project_axis, random_rotation, resample_mask
+from stereotwin.twins.voxels import DEFAULT_VOXEL_SIZE_NM, RadiusTable, voxelize_hull
+
+#: The paper's bisection bracket for delta (§2.4), nm.
+DELTA_RANGE_NM = (0.0, 20.0)
+
+
+def _number(name: str, value) -> float:
+    if isinstance(value, bool):
+        raise ParameterError(f"{name} must be a number, got {value!r}")
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise ParameterError(f"{name} must be a number, got {value!r}") from None
+    if not np.isfinite(v):
+        raise ParameterError(f"{name} must be finite, got {value!r}")
+    return v
+
+
+@dataclass
+class PackingParameters:
+    """Parameters of the sphere packing model (§2.2.2, §2.4).
+
+    Attributes
+    ----------
+    r_sphere_nm : float
+        Sphere radius.
+    delta_nm : float
+        Closing magnitude.
+    n_scale : float
+        Factor on the sphere count ``3 V / (4 pi r^3)`` (1 = paper).
+    gamma_measured : float or None
+        Mean measured outline roughness.
+    gamma_simulated : float or None
+        Simulated roughness at the last bisection step.
+    r_sphere_per_image_nm, gamma_per_image : list of float
+        Per high-resolution image.
+    bisection_trace : list of dict
+        One entry per bisection step.
+    n_hulls, n_axes : int
+        Averaging of the simulated roughness.
+    voxel_size_nm, pixel_size_nm : float
+        Voxel size of the simulation and HR pixel size of the virtual projection.
+    max_iterations : int
+        Packing iteration cap used.
+    stop_on_stall : bool
+        Packing stopping rule. Default True: the stall rule, measured equivalent to
+        the paper's 10,000-iteration cap on the 3D descriptors (docs/twins.md) and
+        ~30x faster; False is the paper's rule.
+    erosion : str
+        Closing variant used.
+    seed : int or None
+    r_sphere_method : str
+        ``"direct"`` (outline estimate) or ``"matched"`` (estimator-bias corrected).
+    r_sphere_statistic : str
+        ``"median"`` or ``"weighted_mean"`` (the paper's) pooling of the run radii.
+    r_sphere_estimate_nm : float or None
+        The outline estimate of the measured images (equals ``r_sphere_nm`` for "direct").
+    """
+
+    r_sphere_nm: float
+    delta_nm: float
+    n_scale: float = 1.0
+    gamma_measured: float | None = None
+    gamma_simulated: float | None = None
+    r_sphere_per_image_nm: list = field(default_factory=list)
+    gamma_per_image: list = field(default_factory=list)
+    bisection_trace: list = field(default_factory=list)
+    n_hulls: int = 0
+    n_axes: int = 0
+    voxel_size_nm: float = DEFAULT_VOXEL_SIZE_NM
+    pixel_size_nm: float | None = None
+    max_iterations: int = 10_000
+    stop_on_stall: bool = True
+    erosion: str = "paper"
+    seed: int | None = None
+    r_sphere_method: str = "direct"
+    r_sphere_statistic: str = "median"
+    r_sphere_estimate_nm: float | None = None
+
+    def __post_init__(self):
+        self.validate()
+
+    def validate(self) -> None:
+        """Raise :class:`ParameterError` unless the parameters define a packing model."""
+        r = _number("r_sphere_nm", self.r_sphere_nm)
+        d = _number("delta_nm", self.delta_nm)
+        s = _number("n_scale", self.n_scale)
+        if not r > 0:
+            raise ParameterError(f"r_sphere_nm must be positive, got {r!r}")
+        if not d >= 0:
+            raise ParameterError(f"delta_nm must be >= 0, got {d!r}")
+        if not s > 0:
+            raise ParameterError(f"n_scale must be positive, got {s!r}")
+        self.r_sphere_nm, self.delta_nm, self.n_scale = r, d, s
+        if self.erosion not in ("paper", "adjunct"):
+            raise ParameterError("erosion must be 'paper' or 'adjunct'")
+        if not (self.voxel_size_nm > 0):
+            raise ParameterError("voxel_size_nm must be positive")
+
+    def to_dict(self) -> dict:
+        from stereotwin.twins.mesh import json_safe
+
+        return json_safe(asdict(self))
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "PackingParameters":
+        known = {f for f in cls.__dataclass_fields__}
+        unknown = set(d) - known
+        if unknown:
+            raise ParameterError(f"unknown packing parameters: {sorted(unknown)}")
+        return cls(**{k: v for k, v in d.items()})
+
+
+def hull_radius_table(hull_model, coefficients_nm, *, n_theta: int = 181,
+                      n_phi: int = 360) -> RadiusTable:
+    """Tabulate one hull of ``hull_model`` (duck-typed: ``radius_nm`` or ``radius_fn``).
+
+    Radii are clamped at 0 (no material beyond the star point where the raw
+    expansion is negative), as ``HullModel.radius_fn`` does.
+    """
+    dirs = RadiusTable.grid_directions(n_theta, n_phi).reshape(-1, 3)
+    c = np.asarray(coefficients_nm, dtype=float)
+    if hasattr(hull_model, "radius_nm"):
+        vals = np.asarray(hull_model.radius_nm(c[None, :], dirs), dtype=float)[0]
+    else:
+        vals = np.asarray(hull_model.radius_fn(c)(dirs), dtype=float)
+    return RadiusTable.from_values(np.clip(vals, 0.0, None).reshape(n_theta, n_phi))
+
+
+#: Statistics of the per-run circle radii that :func:`measure_highres` can pool.
+R_SPHERE_STATISTICS = ("median", "weighted_mean")
+
+
+def measure_highres(highres_masks, *, offset: int = 10, min_run_length: int = 10,
+                    statistic: str = "median") -> dict:
+    """``r_sphere`` (pooled over images) and the mean ``gamma_O`` of HR masks (§2.4).
+
+    Parameters
+    ----------
+    highres_masks : list of (mask, pixel_size_nm)
+    offset, min_run_length
+        Outline analysis (:func:`stereotwin.outline.analyse_outline`).
+    statistic : {"median", "weighted_mean"}
+        How the circle radii ``r_I`` of the convex runs of all images are pooled.
+        ``"weighted_mean"`` is the paper's ``sum r_I #I / sum #I``. Default
+        ``"median"`` (a deviation, measured): on true silhouettes of closed packings
+        (r = 1.3/1.6/1.9 nm, delta = 0.8 nm, 18 views) the weighted mean read
+        1.70/1.83/2.01 nm (sd 2-4%), the median 1.31/1.60/1.88 nm (sd 0.5%): long
+        runs that follow the particle's own curvature get large radii and large
+        weights.
+
+    Returns
+    -------
+    dict with ``r_sphere_nm`` (the chosen statistic), ``r_sphere_weighted_mean_nm``,
+    ``r_sphere_median_nm``, ``gamma_measured`` (``h = r_sphere_nm``),
+    ``r_sphere_per_image_nm`` (the paper's per-image estimate), ``gamma_per_image``,
+    ``pixel_size_nm`` (of the first image).
+    """
+    from stereotwin import outline as ol
+
+    if statistic not in R_SPHERE_STATISTICS:
+        raise ParameterError(f"statistic must be one of {R_SPHERE_STATISTICS}")
+    if not highres_masks:
+        raise ParameterError("at least one high-resolution mask is needed")
+    analyses = []
+    for item in highres_masks:
+        try:
+            mask, px = item
+        except (TypeError, ValueError):
+            raise ParameterError("highres_masks must be a list of (mask, pixel_size_nm) pairs")
+        analyses.append(ol.analyse_outline(np.asarray(mask), float(px), offset=offset,
+                                           min_run_length=min_run_length))
+    radii = np.concatenate([a.run_radii_px * a.pixel_size_nm for a in analyses])
+    weights = np.concatenate([np.array([ln - 1 for _, ln in a.runs], float) for a in analyses])
+    r_wmean = float(np.sum(radii * weights) / np.sum(weights))
+    r_median = float(np.median(radii))
+    r = r_median if statistic == "median" else r_wmean
+    gammas = [ol.roughness(a.outline, r / a.pixel_size_nm) for a in analyses]
+    return {
+        "r_sphere_nm": r,
+        "r_sphere_weighted_mean_nm": r_wmean,
+        "r_sphere_median_nm": r_median,
+        "gamma_measured": float(np.mean(gammas)),
+        "r_sphere_per_image_nm": [a.r_sphere_nm for a in analyses],
+        "gamma_per_image": gammas,
+        "pixel_size_nm": analyses[0].pixel_size_nm,
+    }
+
+
+def _rotate_zyx(centres_zyx: np.ndarray, rot: np.ndarray) -> np.ndarray:
+    xyz = centres_zyx[:, ::-1]
+    return (xyz @ rot.T)[:, ::-1]
+
+
+class ClosingCache:
+    """Closings of one (rotated) packing for several ``delta`` values.
+
+    The dilation's distance transform (distance of every background voxel to
+    ``B``) does not depend on ``delta``: it is computed once, on a grid padded for
+    the largest ``delta`` seen so far, and cropped for smaller ones; each
+    ``delta`` then costs one EDT (the erosion). The result is identical to
+    :func:`~stereotwin.twins.closing.close_packing` (tested).
+    """
+
+    def __init__(self, centres_nm, r_sphere_nm: float, voxel_size_nm: float,
+                 erosion: str = "paper"):
+        from stereotwin.twins.closing import packing_grid
+
+        self.centres = np.asarray(centres_nm, float)
+        self.r = float(r_sphere_nm)
+        self.v = float(voxel_size_nm)
+        self.erosion = erosion
+        self.shape_b, self.origin_b = packing_grid(self.centres, self.r, self.v, margin_vox=1)
+        self.pad = -1
+        self.b = self.dist = None
+
+    def closed(self, delta_nm: float) -> np.ndarray:
+        from stereotwin.twins.closing import (
+            _edt_vox, dilation_threshold_vox, erode_voxels, rasterize_balls,
+        )
+
+        v = self.v
+        if delta_nm == 0:
+            return rasterize_balls((self.centres - self.origin_b) / v, self.r / v, self.shape_b)
+        need = int(np.ceil(delta_nm / v)) + 1
+        if need > self.pad:
+            shape = tuple(n + 2 * need for n in self.shape_b)
+            self.b = rasterize_balls((self.centres - (self.origin_b - need * v)) / v,
+                                     self.r / v, shape)
+            self.dist = _edt_vox(~self.b, outside_false=False)
+            self.pad = need
+        o = self.pad - need
+        sl = tuple(slice(o, n - o) for n in self.b.shape)
+        d = self.b[sl] | (self.dist[sl] <= dilation_threshold_vox(delta_nm / v))
+        e = erode_voxels(d, delta_nm, voxel_size_nm=v, erosion=self.erosion)
+        return np.ascontiguousarray(e[need:-need, need:-need, need:-need])
+
+
+def silhouette_imaging(voxels, voxel_size_nm: float, pixel_size_nm: float, seed=None):
+    """Virtual projection of the paper (§2.4): the silhouette along axis 0 at the pixel size."""
+    return resample_mask(project_axis(voxels, 0), voxel_size_nm, pixel_size_nm)
+
+
+def bright_field_imaging(*, edge: str = "otsu", **imaging):
+    """A virtual measurement through the synthetic microscope and the HR segmentation.
+
+    Returns a callable ``(voxels, voxel_size_nm, pixel_size_nm, seed) -> mask`` that
+    renders a bright-field image (:func:`stereotwin.synthetic.render_highres_particle`,
+    beam along axis 0, ``imaging`` passed on) and segments it as measured particles are
+    (:func:`stereotwin.segmentation.segment_highres` with ``edge``). Using it in
+    :func:`calibrate_packing` makes the simulated outlines carry the same segmentation
+    bias as the measured ones (READING items 6 and 13).
+    """
+
+    def measure(voxels, voxel_size_nm, pixel_size_nm, seed=None):
+        from stereotwin.segmentation import segment_highres
+        from stereotwin.synthetic.scene import render_highres_particle
+
+        img = render_highres_particle(voxels, voxel_size_nm, pixel_size_nm=pixel_size_nm,
+                                      seed=seed, **imaging)
+        mask, _ = segment_highres(img.image, pixel_size_nm, edge=edge)
+        return mask
+
+    return measure
+
+
+def virtual_masks(packings, rotations, r_sphere_nm: float, delta_nm: float, *,
+                  voxel_size_nm: float, pixel_size_nm: float, n_axes: int = 3,
+                  erosion: str = "paper", imaging=None, seed=0,
+                  caches: list | None = None) -> list[np.ndarray]:
+    """Virtual HR projections of the closed packings, one per hull and axis.
+
+    Parameters
+    ----------
+    packings : list of ndarray (n_i, 3)
+        Sphere centres (nm, ``(z, y, x)``) per hull.
+    rotations : list of (3, 3) ndarray
+        One rotation (xyz) per hull; the views are the rotated frame's axes.
+    imaging : callable, optional
+        ``(voxels, voxel_size_nm, pixel_size_nm, seed) -> mask`` (beam along axis 0);
+        default :func:`silhouette_imaging`.
+    caches : list of ClosingCache, optional
+        One per hull, reused across calls with the same packings and radius.
+    """
+    imaging = silhouette_imaging if imaging is None else imaging
+    out = []
+    for k, (centres, rot) in enumerate(zip(packings, rotations)):
+        if caches is not None:
+            closed = caches[k].closed(delta_nm)
+        else:
+            closed, _ = close_packing(_rotate_zyx(centres, rot), r_sphere_nm, delta_nm,
+                                      voxel_size_nm=voxel_size_nm, erosion=erosion)
+        for axis in range(n_axes):
+            view = np.ascontiguousarray(np.moveaxis(closed, axis, 0))
+            sub = int(np.random.SeedSequence(seed, spawn_key=(k, axis)).generate_state(1)[0])
+            out.append(np.asarray(imaging(view, voxel_size_nm, pixel_size_nm, sub), dtype=bool))
+    return out
+
+
+def simulated_roughness(packings, rotations, r_sphere_nm: float, delta_nm: float, *,
+                        voxel_size_nm: float, pixel_size_nm: float, n_axes: int = 3,
+                        erosion: str = "paper", h_nm: float | None = None, imaging=None,
+                        seed=0, return_masks: bool = False, caches: list | None = None):
+    """``gamma_O`` (``ew:roughness``, ``h = h_nm``, default ``r_sphere_nm``) of every
+    virtual projection of :func:`virtual_masks`."""
+    from stereotwin import outline as ol
+
+    masks = virtual_masks(packings, rotations, r_sphere_nm, delta_nm,
+                          voxel_size_nm=voxel_size_nm, pixel_size_nm=pixel_size_nm,
+                          n_axes=n_axes, erosion=erosion, imaging=imaging, seed=seed,
+                          caches=caches)
+    h_px = (r_sphere_nm if h_nm is None else h_nm) / pixel_size_nm
+    gammas = [ol.roughness(ol.trace_outline(m), h_px) for m in masks]
+    return (gammas, masks) if return_masks else gammas
+
+
+def _pack_hulls(hull_model, n_hulls, seed, r, voxel_size_nm, max_iterations, n_scale,
+                stop_on_stall, report):
+    packings, rotations, info = [], [], []
+    for k in range(int(n_hulls)):
+        ss = np.random.SeedSequence(seed, spawn_key=(k,))
+        s_hull, s_pack, s_rot = ss.spawn(3)
+        coeff = hull_model.sample_coefficients_nm(1, int(s_hull.generate_state(1)[0]))[0]
+        hull, origin = voxelize_hull(hull_radius_table(hull_model, coeff),
+                                     voxel_size_nm=voxel_size_nm)
+        pk = pack_spheres(hull, voxel_size_nm=voxel_size_nm, r_sphere_nm=r, origin_nm=origin,
+                          seed=s_pack, max_iterations=max_iterations, n_scale=n_scale,
+                          stop_on_stall=stop_on_stall)
+        packings.append(pk.centres_nm)
+        rotations.append(random_rotation(np.random.default_rng(s_rot)))
+        info.append(pk.summary())
+        report({"stage": "packing", "step": k + 1, "total": int(n_hulls),
+                "r_sphere_nm": r, "n_spheres": pk.n_spheres, "iterations": pk.iterations})
+    return packings, rotations, info
+
+
+def _next_radius(history, r_hat: float) -> float:
+    """Next ``r`` solving ``r_hat_simulated(r) = r_hat_measured``.
+
+    First step: the fixed point ``r * r_hat / r_hat_sim`` (exact if the estimator
+    were proportional to ``r``). Later steps: the secant through the last two
+    ``(r, r_hat_sim)`` pairs (the estimator is affine rather than proportional in
+    ``r``: measured ``r_hat ~ 0.55 r + 1.0 nm`` on silhouettes of packings with
+    ``r ~ 1.6 nm``), its slope clamped to [0.4, 1.5] and the step to +-15% (two
+    noisy estimator values close together give a noisy slope).
+    """
+    r, rs = history[-1]
+    if len(history) < 2:
+        return r * r_hat / rs
+    r0, rs0 = history[-2]
+    slope = (rs - rs0) / (r - r0) if r != r0 else rs / r
+    slope = float(np.clip(slope, 0.4, 1.5))
+    step = float(np.clip((r_hat - rs) / slope, -0.15 * r, 0.15 * r))
+    return r + step
+
+
+def calibrate_packing(
+    hull_model,
+    highres_masks,
+    *,
+    n_hulls: int = 4,
+    seed: int = 0,
+    voxel_size_nm: float = DEFAULT_VOXEL_SIZE_NM,
+    progress: Callable[[dict], None] | None = None,
+    n_axes: int = 3,
+    n_scale: float = 1.0,
+    delta_range_nm: tuple[float, float] = DELTA_RANGE_NM,
+    tolerance_nm: float | None = None,
+    max_iterations: int = 10_000,
+    stop_on_stall: bool = True,
+    erosion: str = "paper",
+    r_sphere_method: str = "direct",
+    r_sphere_statistic: str = "median",
+    imaging=None,
+    max_outer: int = 3,
+    r_tolerance: float = 0.02,
+    offset: int = 10,
+    min_run_length: int = 10,
+) -> PackingParameters:
+    """Calibrate ``r_sphere`` and ``delta`` of the sphere packing model (§2.4).
+
+    Parameters
+    ----------
+    hull_model
+        A fitted hull model (``sample_coefficients_nm(n, seed)`` and ``radius_nm`` or
+        ``radius_fn``), e.g. :class:`stereotwin.hull.HullModel`.
+    highres_masks : list of (mask, pixel_size_nm)
+        Segmented high-resolution particles.
+    n_hulls : int
+        Hull realisations averaged per bisection step.
+    seed : int
+        Seeds hulls, packings, rotations and virtual images.
+    voxel_size_nm : float
+        Simulation voxel size (default 0.102 nm).
+    progress : callable, optional
+        Called with a dict (``stage``, ``step``, ``total``, ...) after each stage/step.
+    n_axes : int
+        Projection axes per hull (1..3).
+    n_scale : float
+        Sphere-count factor (1 = paper).
+    delta_range_nm : (float, float)
+        Bisection bracket (paper: 0 and 20 nm).
+    tolerance_nm : float, optional
+        Final bracket width; default half a voxel.
+    max_iterations, stop_on_stall
+        Packing stopping rule (default: the stall rule, see :class:`PackingParameters`).
+    erosion : {"paper", "adjunct"}
+    r_sphere_method : {"direct", "matched"}
+        ``"direct"`` (default, the paper's procedure): ``r_sphere`` is the outline
+        estimate itself. ``"matched"``: ``r_sphere`` is corrected until the same
+        estimator applied to the virtual projections returns the measured value (a
+        fixed-point step ``r <- r * r_hat_measured / r_hat_simulated``, then secant
+        steps, :func:`_next_radius`), alternating with the delta bisection (full
+        bracket first, then warm-started around the previous delta), at most
+        ``max_outer`` radius updates or until the proposed change is below
+        ``r_tolerance`` (relative); the returned pair is the last one the bisection
+        ran for. It removes an estimator's bias but amplifies its noise by the
+        inverse of its slope (0.55 for the weighted mean: measured, docs/twins.md).
+    r_sphere_statistic : {"median", "weighted_mean"}
+        Pooling of the run radii (:func:`measure_highres`); ``"weighted_mean"`` is
+        the paper's formula, default ``"median"`` (measured nearly unbiased).
+        Otsu masks of bright-field images read larger radii than true silhouettes
+        (READING 13); ``imaging=bright_field_imaging()`` lets the virtual outlines
+        carry the same segmentation, but with the weighted mean it did not recover
+        r (2.58 instead of 1.6 nm), so an edge-accurate segmentation is the remedy.
+    imaging : callable, optional
+        Virtual measurement ``(voxels, voxel_size_nm, pixel_size_nm, seed) -> mask``;
+        default the silhouette (the paper's virtual projection).
+    offset, min_run_length
+        Outline analysis (see :mod:`stereotwin.outline`).
+
+    Returns
+    -------
+    PackingParameters
+        With ``bisection_trace`` (every step of every round, ``round`` key) and, for
+        ``"matched"``, the rounds in ``bisection_trace[i]["round"]`` and the
+        estimator values ``r_hat_simulated_nm``.
+    """
+    if int(n_hulls) < 1 or not (1 <= int(n_axes) <= 3):
+        raise ParameterError("n_hulls must be >= 1 and n_axes in 1..3")
+    if r_sphere_method not in ("direct", "matched"):
+        raise ParameterError("r_sphere_method must be 'direct' or 'matched'")
+    lo0, hi0 = (float(x) for x in delta_range_nm)
+    if not (0 <= lo0 < hi0):
+        raise ParameterError("delta_range_nm must satisfy 0 <= low < high")
+    tol = 0.5 * voxel_size_nm if tolerance_nm is None else float(tolerance_nm)
+    if not tol > 0:
+        raise ParameterError("tolerance_nm must be positive")
+    report = progress or (lambda info: None)
+
+    meas = measure_highres(highres_masks, offset=offset, min_run_length=min_run_length,
+                           statistic=r_sphere_statistic)
+    r_hat = meas["r_sphere_nm"]
+    gamma_m = meas["gamma_measured"]  # h = r_hat
+    px = meas["pixel_size_nm"]
+    report({"stage": "measured", "r_sphere_nm": r_hat, "gamma_measured": gamma_m})
+
+    r = r_hat
+    trace = []
+    gamma_s = None
+
+    last = {}
+    cache_state = {}
+
+    def caches_for(packings, rotations, r):
+        key = (id(packings), r)
+        if cache_state.get("key") != key:
+            cache_state["key"] = key
+            cache_state["caches"] = [ClosingCache(_rotate_zyx(c, rot), r, voxel_size_nm, erosion)
+                                     for c, rot in zip(packings, rotations)]
+        return cache_state["caches"]
+
+    def bisect(packings, rotations, r, lo, hi, rnd, tol):
+        nonlocal gamma_s
+        n_steps = int(np.ceil(np.log2((hi - lo) / tol))) if hi - lo > tol else 0
+        step = 0
+        while hi - lo > tol:
+            d = 0.5 * (lo + hi)
+            gammas, masks = simulated_roughness(
+                packings, rotations, r, d, voxel_size_nm=voxel_size_nm, pixel_size_nm=px,
+                n_axes=int(n_axes), erosion=erosion, h_nm=r_hat, imaging=imaging, seed=seed,
+                return_masks=True, caches=caches_for(packings, rotations, r))
+            last["masks"], last["delta_nm"] = masks, d
+            gamma_s = float(np.mean(gammas))
+            entry = {"round": rnd, "step": step, "r_sphere_nm": r, "delta_nm": d,
+                     "low_nm": lo, "high_nm": hi, "gamma_simulated": gamma_s,
+                     "gamma_std": float(np.std(gammas)), "gammas": gammas,
+                     "gamma_measured": gamma_m}
+            if gamma_s > gamma_m:  # too rough: close more
+                lo = d
+            else:
+                hi = d
+            entry["new_low_nm"], entry["new_high_nm"] = lo, hi
+            trace.append(entry)
+            step += 1
+            report({"stage": "bisection", "round": rnd, "step": step, "total": n_steps,
+                    "delta_nm": d, "gamma_simulated": gamma_s, "gamma_measured": gamma_m})
+        return 0.5 * (lo + hi), lo, hi
+
+    packings, rotations, _ = _pack_hulls(hull_model, n_hulls, seed, r, voxel_size_nm,
+                                         max_iterations, n_scale, stop_on_stall, report)
+    delta, _, _ = bisect(packings, rotations, r, lo0, hi0, 0, tol)
+    if r_sphere_method == "matched":
+        history = []
+        for rnd in range(int(max_outer)):
+            # the estimator on the projections of the last bisection step (within tol/2)
+            r_hat_sim = measure_highres([(m, px) for m in last["masks"]], offset=offset,
+                                        min_run_length=min_run_length,
+                                        statistic=r_sphere_statistic)["r_sphere_nm"]
+            history.append((r, r_hat_sim))
+            r_new = _next_radius(history, r_hat)
+            trace.append({"round": rnd, "step": "r_update", "r_sphere_nm": r,
+                          "delta_nm": last["delta_nm"], "r_hat_simulated_nm": r_hat_sim,
+                          "r_hat_measured_nm": r_hat, "r_new_nm": r_new})
+            report({"stage": "r_update", "round": rnd, "r_sphere_nm": r, "r_new_nm": r_new,
+                    "delta_nm": delta})
+            if abs(r_new - r) <= r_tolerance * r or rnd == int(max_outer) - 1:
+                break  # (r, delta) stays the last pair the bisection ran for
+            r = r_new
+            packings, rotations, _ = _pack_hulls(hull_model, n_hulls, seed, r, voxel_size_nm,
+                                                 max_iterations, n_scale, stop_on_stall,
+                                                 report)
+            # warm start around the previous delta; the full bracket when the answer
+            # lands on an inner edge of the warm one
+            w = max(4 * tol, 0.3 * delta)
+            wlo, whi = max(lo0, delta - w), min(hi0, delta + w)
+            delta, blo, bhi = bisect(packings, rotations, r, wlo, whi, rnd + 1, tol)
+            if (blo <= wlo and wlo > lo0) or (bhi >= whi and whi < hi0):
+                delta, _, _ = bisect(packings, rotations, r, lo0, hi0, rnd + 1, tol)
+    return PackingParameters(
+        r_sphere_nm=float(r), delta_nm=float(delta), n_scale=float(n_scale),
+        gamma_measured=float(gamma_m), gamma_simulated=gamma_s,
+        r_sphere_per_image_nm=meas["r_sphere_per_image_nm"],
+        gamma_per_image=meas["gamma_per_image"], bisection_trace=trace,
+        n_hulls=int(n_hulls), n_axes=int(n_axes), voxel_size_nm=float(voxel_size_nm),
+        pixel_size_nm=float(px), max_iterations=int(max_iterations),
+        stop_on_stall=bool(stop_on_stall), erosion=erosion, seed=seed,
+        r_sphere_method=r_sphere_method, r_sphere_statistic=r_sphere_statistic,
+        r_sphere_estimate_nm=float(r_hat))

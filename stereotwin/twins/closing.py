@@ -1,0 +1,277 @@
+"""Morphological closing ``c_delta = e_delta(d_delta(B))`` on voxels (paper §2.2.2).
+
+The paper defines, for ``delta >= 0``,
+
+    d_delta(B) = {x : there is a y in B with |x - y| <= delta}
+    e_delta(B) = {x in B : there is no y outside B with |x - y| < delta}
+
+(no equation labels; "closing" in §2.2.2). Both are thresholds of Euclidean
+distance transforms (READING item 8), so no structuring-element loop is
+needed whatever ``delta`` (200 voxels at 20 nm and 0.102 nm):
+
+* dilation: ``d_delta(B) = B  u  {x : EDT_to_B(x) <= delta}`` (the EDT of the
+  complement, distance to the nearest voxel centre of ``B``);
+* erosion: ``e_delta(X) = {x in X : EDT_to_complement(x) >= delta}``. "No y
+  outside with ``|x - y| < delta``" is "the nearest outside voxel centre is at
+  distance ``>= delta``": the strict inequality of the paper becomes a
+  non-strict threshold of the EDT.
+
+On the voxel grid the dilation uses the closed ball ``{|k| <= delta}`` and the
+paper's erosion the open ball ``{|k| < delta}``. The two differ only when some
+lattice vector has ``|k| = delta`` exactly (``(delta/v)^2`` a sum of three
+squares); then the paper's closing keeps voxels the adjunct erosion (closed
+ball, ``EDT > delta``) would remove, so ``c`` is still extensive (``B`` is
+contained in ``c_delta(B)``) but not exactly idempotent. ``erosion="paper"`` is
+the default; ``erosion="adjunct"`` gives the morphological closing by the
+closed digital ball. Lattice distances are ``sqrt(k)`` for integers ``k``;
+thresholds are placed between consecutive ``sqrt(k)`` so that float32 EDT
+values are classified exactly.
+
+The grid is padded by ``ceil(delta / v) + 1`` voxels (READING item 9) so that
+the dilation is not clipped; the result is cropped back (the closing lies in
+the convex hull of ``B``).
+
+For a sphere packing ``B = U_i B(p_i, r)``, :func:`close_packing` rasterises
+``B`` exactly (row intervals plus a cumulative sum) and closes the voxels. The
+continuous dilation ``U_i B(p_i, r + delta)`` would save one EDT, but it was
+measured to break the monotonicity in ``delta`` badly (up to 8% of the volume
+on 10-voxel spheres): a continuous dilation followed by a lattice erosion
+erodes by ``sqrt(floor(delta^2))`` voxels rather than ``delta``, a lag that
+jumps with ``delta``. Dilating and eroding with the same digital ball keeps
+the closed volume monotone up to lattice fluctuations (~0.2%, digital balls of
+different radii are not compatible, so digital closings form no exact
+granulometry).
+
+Lattice ties. With ``erosion="paper"`` and ``delta`` exactly a lattice
+distance (e.g. one voxel), voxels at distance exactly ``delta`` from the
+outside survive, which at ``delta = v`` leaves ``d_delta(B)`` uneroded. This is
+the printed inequality taken literally on the lattice; ``erosion="adjunct"``
+avoids it. Calibrated ``delta`` values come from a bisection and are never
+exact ties in practice.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from stereotwin.errors import ParameterError
+
+try:
+    import edt as _edt
+except ImportError:  # pragma: no cover
+    _edt = None
+
+
+def _edt_vox(mask: np.ndarray, parallel: int = 1, outside_false: bool = True) -> np.ndarray:
+    """EDT (voxel units, float32): distance of each True voxel to the nearest False voxel
+    centre. ``outside_false``: voxels beyond the array count as False (else as True)."""
+    if _edt is not None:
+        return _edt.edt(np.ascontiguousarray(mask, dtype=bool), black_border=outside_false,
+                        parallel=parallel)
+    from scipy.ndimage import distance_transform_edt
+
+    padded = np.pad(mask, 1, constant_values=not outside_false)
+    return distance_transform_edt(padded)[1:-1, 1:-1, 1:-1].astype(np.float32)
+
+
+def _lattice_threshold(k: int) -> float:
+    """A value strictly between ``sqrt(k)`` and ``sqrt(k + 1)`` (just above ``sqrt(k)``)."""
+    return math.sqrt(k) + 0.25 * (math.sqrt(k + 1) - math.sqrt(k))
+
+
+def dilation_threshold_vox(delta_vox: float) -> float:
+    """EDT threshold ``t`` with ``EDT <= t  <=>  |k| <= delta`` on the lattice."""
+    return _lattice_threshold(int(math.floor(delta_vox * delta_vox + 1e-9)))
+
+
+def erosion_threshold_vox(delta_vox: float, erosion: str = "paper") -> float:
+    """EDT threshold ``t`` with ``EDT > t  <=>  |k| >= delta`` (paper) or ``|k| > delta`` (adjunct)."""
+    d2 = delta_vox * delta_vox
+    if erosion == "paper":
+        k = int(math.ceil(d2 - 1e-9))  # smallest lattice |k|^2 >= delta^2
+        return _lattice_threshold(k - 1) if k >= 1 else -1.0
+    if erosion == "adjunct":
+        k = int(math.floor(d2 + 1e-9))  # largest lattice |k|^2 <= delta^2
+        return _lattice_threshold(k)
+    raise ParameterError("erosion must be 'paper' or 'adjunct'")
+
+
+def _check(delta_nm, voxel_size_nm):
+    if not (voxel_size_nm > 0):
+        raise ParameterError("voxel_size_nm must be positive")
+    if not (delta_nm >= 0) or not np.isfinite(delta_nm):
+        raise ParameterError("delta_nm must be a finite number >= 0")
+
+
+def dilate_voxels(voxels: np.ndarray, delta_nm: float, *, voxel_size_nm: float,
+                  parallel: int = 1) -> np.ndarray:
+    """``d_delta`` on a grid that already has a margin of ``delta`` (same shape)."""
+    _check(delta_nm, voxel_size_nm)
+    x = np.asarray(voxels, dtype=bool)
+    if delta_nm == 0:
+        return x.copy()
+    dist = _edt_vox(~x, parallel, outside_false=False)
+    return x | (dist <= dilation_threshold_vox(delta_nm / voxel_size_nm))
+
+
+def erode_voxels(voxels: np.ndarray, delta_nm: float, *, voxel_size_nm: float,
+                 erosion: str = "paper", parallel: int = 1) -> np.ndarray:
+    """``e_delta``: voxels whose nearest outside voxel centre is at ``>= delta`` (same shape)."""
+    _check(delta_nm, voxel_size_nm)
+    x = np.asarray(voxels, dtype=bool)
+    t = erosion_threshold_vox(delta_nm / voxel_size_nm, erosion)
+    if t < 0:
+        return x.copy()
+    return _edt_vox(x, parallel) > t
+
+
+def close_voxels(voxels: np.ndarray, delta_nm: float, *, voxel_size_nm: float,
+                 erosion: str = "paper", parallel: int = 1) -> np.ndarray:
+    """Closing ``c_delta(B) = e_delta(d_delta(B))`` of a voxel set by distance transforms.
+
+    Parameters
+    ----------
+    voxels : ndarray of bool, shape (nz, ny, nx)
+        ``B``.
+    delta_nm : float
+        Closing magnitude ``delta >= 0`` in nm.
+    voxel_size_nm : float
+        Voxel side length in nm.
+    erosion : {"paper", "adjunct"}
+        ``"paper"``: the printed strict inequality (``EDT >= delta``);
+        ``"adjunct"``: erosion by the closed ball (``EDT > delta``).
+    parallel : int
+        Threads for the ``edt`` package.
+
+    Returns
+    -------
+    ndarray of bool, same shape as ``voxels``. The grid is padded internally by
+    ``ceil(delta / v) + 1`` voxels, so nothing is clipped.
+    """
+    _check(delta_nm, voxel_size_nm)
+    b = np.asarray(voxels, dtype=bool)
+    if b.ndim != 3:
+        raise ParameterError("voxels must be a 3D array")
+    if delta_nm == 0:
+        return b.copy()  # c_0(B) = B
+    pad = int(math.ceil(delta_nm / voxel_size_nm)) + 1
+    x = np.pad(b, pad)
+    d = dilate_voxels(x, delta_nm, voxel_size_nm=voxel_size_nm, parallel=parallel)
+    e = erode_voxels(d, delta_nm, voxel_size_nm=voxel_size_nm, erosion=erosion, parallel=parallel)
+    return np.ascontiguousarray(e[pad:-pad, pad:-pad, pad:-pad])
+
+
+def rasterize_balls(centres_vox: np.ndarray, radius_vox: float, shape, *,
+                    chunk: int = 256) -> np.ndarray:
+    """Voxels whose centres lie in the union of closed balls (exact).
+
+    Parameters
+    ----------
+    centres_vox : ndarray, shape (n, 3)
+        Ball centres in voxel index units, ``(z, y, x)``.
+    radius_vox : float
+        Ball radius in voxels.
+    shape : tuple of 3 ints
+        Output grid shape.
+
+    Returns
+    -------
+    ndarray of bool, ``shape``: ``True`` where ``min_i |x - c_i| <= radius``.
+
+    Each ball contributes one x-interval per (z, y) row (``|x - c| <= R``
+    solved for x); intervals are accumulated in an int16 difference array
+    (+1 at the first voxel, -1 after the last) whose cumulative sum along x
+    counts the covering balls.
+    """
+    nz, ny, nx = (int(s) for s in shape)
+    c = np.asarray(centres_vox, dtype=float).reshape(-1, 3)
+    R = float(radius_vox)
+    diff = np.zeros((nz, ny, nx + 1), dtype=np.int16)
+    flat = diff.reshape(-1)
+    K = int(math.ceil(R)) + 1
+    off = np.arange(-K, K + 1)
+    oz, oy = np.meshgrid(off, off, indexing="ij")
+    oz = oz.reshape(-1)
+    oy = oy.reshape(-1)
+    R2 = R * R
+    for s in range(0, c.shape[0], chunk):
+        cc = c[s:s + chunk]
+        iz = np.floor(cc[:, 0])[:, None].astype(np.int64) + oz[None]
+        iy = np.floor(cc[:, 1])[:, None].astype(np.int64) + oy[None]
+        rem = R2 - (iz - cc[:, 0:1]) ** 2 - (iy - cc[:, 1:2]) ** 2
+        ok = (rem >= 0) & (iz >= 0) & (iz < nz) & (iy >= 0) & (iy < ny)
+        half = np.sqrt(np.where(ok, rem, 0.0))
+        cx = np.broadcast_to(cc[:, 2:3], half.shape)
+        x0 = np.ceil(cx - half).astype(np.int64)
+        x1 = np.floor(cx + half).astype(np.int64)
+        np.clip(x0, 0, nx, out=x0)
+        np.clip(x1, -1, nx - 1, out=x1)
+        ok &= x1 >= x0
+        base = (iz[ok] * ny + iy[ok]) * (nx + 1)
+        np.add.at(flat, base + x0[ok], 1)
+        np.add.at(flat, base + x1[ok] + 1, -1)
+    out = np.empty((nz, ny, nx), dtype=bool)
+    for z0 in range(0, nz, 32):
+        z1 = min(nz, z0 + 32)
+        out[z0:z1] = np.cumsum(diff[z0:z1, :, :nx], axis=2, dtype=np.int16) > 0
+    return out
+
+
+def packing_grid(centres_nm: np.ndarray, radius_nm: float, voxel_size_nm: float,
+                 margin_vox: int = 1):
+    """Lattice-aligned grid (shape, origin_nm) holding balls of ``radius_nm`` plus a margin.
+
+    The grid points are integer multiples of ``voxel_size_nm`` (the same lattice
+    as :func:`voxelize_hull`), so that a closed twin and its hull share voxels.
+    """
+    c = np.asarray(centres_nm, float).reshape(-1, 3)
+    v = float(voxel_size_nm)
+    lo = np.floor((c.min(axis=0) - radius_nm) / v).astype(int) - margin_vox
+    hi = np.ceil((c.max(axis=0) + radius_nm) / v).astype(int) + margin_vox
+    return tuple(int(s) for s in hi - lo + 1), lo * v
+
+
+def close_packing(centres_nm: np.ndarray, r_sphere_nm: float, delta_nm: float, *,
+                  voxel_size_nm: float, erosion: str = "paper", parallel: int = 1):
+    """Closed sphere packing ``c_delta(U_i B(p_i, r))`` on a lattice-aligned grid.
+
+    ``B`` is rasterised exactly (:func:`rasterize_balls`) on a grid padded by
+    ``ceil(delta / v) + 1`` voxels and closed by :func:`close_voxels`'s two
+    distance transforms.
+
+    Parameters
+    ----------
+    centres_nm : ndarray, shape (n, 3)
+        Sphere centres, nm, ``(z, y, x)``.
+    r_sphere_nm, delta_nm : float
+        Sphere radius and closing magnitude, nm.
+    voxel_size_nm : float
+    erosion : {"paper", "adjunct"}
+
+    Returns
+    -------
+    voxels : ndarray of bool, shape (nz, ny, nx)
+        Cropped to the bounding box of ``B`` plus one empty voxel (the closing
+        lies in the convex hull of ``B``).
+    origin_nm : ndarray (3,)
+        Centre of voxel (0, 0, 0), nm, ``(z, y, x)``.
+    """
+    _check(delta_nm, voxel_size_nm)
+    if not (r_sphere_nm > 0):
+        raise ParameterError("r_sphere_nm must be positive")
+    v = float(voxel_size_nm)
+    shape_b, origin_b = packing_grid(centres_nm, r_sphere_nm, v, margin_vox=1)
+    if delta_nm == 0:
+        vox = rasterize_balls((np.asarray(centres_nm) - origin_b) / v, r_sphere_nm / v, shape_b)
+        return vox, origin_b
+    pad = int(math.ceil(delta_nm / v)) + 1
+    shape_d = tuple(s + 2 * pad for s in shape_b)
+    origin_d = origin_b - pad * v
+    b = rasterize_balls((np.asarray(centres_nm) - origin_d) / v, r_sphere_nm / v, shape_d)
+    d = dilate_voxels(b, delta_nm, voxel_size_nm=v, parallel=parallel)
+    del b
+    e = erode_voxels(d, delta_nm, voxel_size_nm=v, erosion=erosion, parallel=parallel)
+    del d
+    return np.ascontiguousarray(e[pad:-pad, pad:-pad, pad:-pad]), origin_b

@@ -1,0 +1,169 @@
+"""Triangle meshes of voxelised twins and their GLB export.
+
+* **Surface**: ``skimage.measure.marching_cubes`` at level 0.5 with
+  ``spacing`` = the (effective) voxel size, on a grid padded by one empty
+  voxel so that the surface is closed. Coordinates are converted from the
+  array's ``(z, y, x)`` to ``(x, y, z)`` nm (docs/design.md), the star point of
+  the hull at the origin; faces are oriented outwards (positive volume).
+* **Resolution**: at 0.102 nm a 30 nm particle gives ~8e5 marching-cubes
+  triangles, far above a useful budget. With ``step=None`` the voxels are
+  box-averaged over ``s^3`` blocks (``s`` the largest integer for which
+  marching cubes still yields at least the triangle budget, from the measured
+  ~3 triangles per voxel face of surface) and the 0.5 isosurface of the
+  averaged field is taken: an anti-aliased surface at ``s v`` that keeps the
+  volume (tested within 1%) and costs ``s^3`` less. ``step=1`` meshes every voxel.
+* **Decimation** to ``triangle_budget`` (default 100,000) by quadric edge
+  collapse (``fast_simplification``), which keeps the volume and the outline.
+* **GLB** (binary glTF) in nm: the twin's metadata (model, twin index, seed,
+  descriptors, voxel size, units) goes into the scene's ``extras`` (trimesh
+  writes ``Scene.metadata`` there and reads it back; tested).
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from stereotwin.errors import ParameterError
+
+#: Default triangle budget of an exported twin.
+DEFAULT_TRIANGLE_BUDGET = 100_000
+_TRIANGLES_PER_FACE_AREA = 3.0  # measured: marching cubes on a digitised ball
+
+
+def json_safe(obj):
+    """Recursively convert numpy scalars/arrays and tuples into JSON-compatible values."""
+    if isinstance(obj, dict):
+        return {str(k): json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [json_safe(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return json_safe(obj.tolist())
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
+
+
+def auto_step(surface_area_nm2: float, voxel_size_nm: float, triangle_budget: int) -> int:
+    """Largest block size ``s`` whose marching-cubes mesh still has >= ``triangle_budget``."""
+    est = _TRIANGLES_PER_FACE_AREA * surface_area_nm2 / voxel_size_nm**2
+    return max(1, int(math.floor(math.sqrt(max(est, 1.0) / max(triangle_budget, 1)))))
+
+
+def voxels_to_mesh(
+    voxels: np.ndarray,
+    *,
+    voxel_size_nm: float,
+    origin_nm=None,
+    step: int | None = None,
+    triangle_budget: int | None = DEFAULT_TRIANGLE_BUDGET,
+    surface_area_nm2: float | None = None,
+):
+    """Closed, outward-oriented triangle mesh (trimesh) of a voxel set, in nm.
+
+    Parameters
+    ----------
+    voxels : ndarray of bool, shape (nz, ny, nx)
+    voxel_size_nm : float
+    origin_nm : array (3,), optional
+        Centre of voxel (0, 0, 0), nm, ``(z, y, x)``; default 0.
+    step : int, optional
+        Box-averaging block size; ``None`` chooses it from the triangle budget.
+    triangle_budget : int or None
+        Decimate to at most this many triangles (``None``: no decimation).
+    surface_area_nm2 : float, optional
+        Surface area estimate (used by ``step=None``); computed when absent.
+
+    Returns
+    -------
+    trimesh.Trimesh with vertices in nm, ``(x, y, z)`` order.
+    """
+    import trimesh
+    from skimage.measure import marching_cubes
+
+    x = np.asarray(voxels, dtype=bool)
+    if x.ndim != 3 or not x.any():
+        raise ParameterError("voxels must be a non-empty 3D array")
+    v = float(voxel_size_nm)
+    origin = np.zeros(3) if origin_nm is None else np.asarray(origin_nm, float)
+    if step is None:
+        if surface_area_nm2 is None:
+            from stereotwin.twins.descriptors3d import surface_area_nm2 as _area
+
+            surface_area_nm2 = _area(x, v)
+        step = auto_step(surface_area_nm2, v, triangle_budget or 10**9)
+    s = int(step)
+    if s < 1:
+        raise ParameterError("step must be >= 1")
+    if s == 1:
+        field = np.pad(x, 1).astype(np.float32)
+        first_centre = origin - v
+    else:
+        shape = [-(-n // s) * s for n in x.shape]
+        padded = np.zeros(shape, dtype=np.uint8)
+        padded[: x.shape[0], : x.shape[1], : x.shape[2]] = x
+        counts = padded.reshape(shape[0] // s, s, shape[1] // s, s, shape[2] // s, s).sum(
+            axis=(1, 3, 5), dtype=np.uint16)
+        del padded
+        field = counts.astype(np.float32) / float(s**3)
+        field = np.pad(field, 1)
+        first_centre = origin + (s - 1) / 2.0 * v - s * v
+    # block means are multiples of 1/s^3: a level just off 0.5 avoids vertices on grid nodes
+    level = 0.5 if s == 1 else 0.5 - 0.25 / s**3
+    verts, faces, _, _ = marching_cubes(field, level=level, spacing=(s * v,) * 3)
+    verts = verts + first_centre  # zyx nm
+    verts = verts[:, ::-1]  # xyz
+    faces = faces[:, ::-1]  # the axis reversal mirrors: restore the winding
+    if triangle_budget is not None and faces.shape[0] > triangle_budget:
+        import fast_simplification
+
+        # simplify in unit-box coordinates: measured to keep the mesh watertight
+        # (in raw nm coordinates some collapses left open edges)
+        lo = verts.min(axis=0)
+        scale = float(np.ptp(verts, axis=0).max()) or 1.0
+        unit = ((verts - lo) / scale).astype(np.float32)
+        unit, faces = fast_simplification.simplify(
+            unit, np.ascontiguousarray(faces, dtype=np.int64),
+            target_reduction=1.0 - triangle_budget / faces.shape[0])
+        verts = np.asarray(unit, dtype=np.float64) * scale + lo
+    mesh = trimesh.Trimesh(vertices=np.asarray(verts, dtype=np.float64),
+                           faces=np.asarray(faces, dtype=np.int64), process=False)
+    if mesh.volume < 0:
+        mesh.invert()
+    return mesh
+
+
+def write_glb(mesh, path, metadata: dict | None = None) -> Path:
+    """Write ``mesh`` (nm) as binary glTF with ``metadata`` in the scene's ``extras``."""
+    import trimesh
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    meta = json_safe(dict(metadata or {}))
+    meta.setdefault("length_unit", "nm")
+    scene = trimesh.Scene()
+    scene.add_geometry(mesh, geom_name="twin", node_name="twin")
+    scene.metadata["stereotwin"] = meta
+    data = scene.export(file_type="glb")
+    path.write_bytes(data)
+    return path
+
+
+def read_glb(path):
+    """Load a GLB written by :func:`write_glb`: ``(trimesh.Trimesh, metadata dict)``."""
+    import trimesh
+
+    data = Path(path).read_bytes()
+    scene = trimesh.load(io.BytesIO(data), file_type="glb", force="scene")
+    meshes = list(scene.geometry.values())
+    if len(meshes) != 1:
+        raise ParameterError(f"{path}: expected one mesh, found {len(meshes)}")
+    meta = scene.metadata.get("stereotwin", {})
+    # round-trip through JSON: trimesh may hand back its own containers
+    return meshes[0], json.loads(json.dumps(meta))

@@ -1,0 +1,449 @@
+"""Simplified forced-bias packing of overlapping spheres in a hull (paper §2.2.2).
+
+``n`` points are drawn uniformly in the hull ``P``; every iteration each centre
+``p`` moves by the rule printed in §2.2.2 (no equation label; "sphere packing
+move rule"):
+
+    p -> p + (p - x) / 2    if |p - x| <  r                      (boundary push)
+    p -> p + (p - p') / 4   if |p - x| >= r and |p - p'| < 2 r   (neighbour push)
+    p -> p                  otherwise,
+
+with ``x`` the closest point of the complement of ``P`` and ``p'`` the closest
+other centre. As printed, ``p + (p - x)/2`` moves ``p`` *away* from ``x``, i.e.
+inwards, and ``p + (p - p')/4`` moves it away from its neighbour: both reduce
+overlap, which is the stated intent; the signs are implemented as printed.
+The loop ends after ``max_iterations`` (10,000) or when nothing moves.
+The sphere count is ``n = round(3 V / (4 pi r^3))`` (§2.4), V the hull volume.
+
+Choices where the paper is silent (READING item 7):
+
+* **Jacobi update** (default, ``update="jacobi"``): all centres move at once,
+  computed from the configuration at the start of the iteration. The paper's
+  wording ("for each p ... are computed. Finally, the point p is moved")
+  reads as simultaneous; a Jacobi step is independent of the order of the
+  points (a Gauss-Seidel sweep depends on an arbitrary ordering) and is
+  vectorised over all points. ``update="gauss_seidel"`` moves the centres one
+  after another in index order (a Python loop, O(n^2) per sweep: small n only).
+* **Closest outside point.** The Euclidean distance transform of ``P`` (the
+  ``edt`` package, float32, computed once per hull) gives ``|p - x|`` at the
+  voxel nearest to ``p``. ``x`` itself is taken along the EDT's gradient,
+  ``x = c - d(c) grad d / |grad d|`` (``nearest_outside="gradient"``, 4 bytes
+  per voxel), or from the exact feature transform of
+  ``scipy.ndimage.distance_transform_edt(return_indices=True)``
+  (``nearest_outside="feature"``, 12 bytes per voxel more: small hulls only).
+  Distances are to background voxel *centres* (the EDT's convention).
+* **Guard.** In exact arithmetic no centre leaves ``P``; on voxels it can
+  (rounded distances, gradient direction). A move that would put a centre
+  outside ``P`` (the hull voxel at its rounded position is empty) is
+  rejected, the centre stays, and :attr:`Packing.guard_rejections` counts it.
+* **Neighbours** come from a ``scipy.spatial.cKDTree`` rebuilt every
+  iteration and queried with ``k=2`` and ``distance_upper_bound=2 r`` (a
+  nearest neighbour farther than ``2 r`` does not move a centre). A Verlet
+  list was tried and dropped: in the jammed regime every centre moves by
+  ~r/3 per iteration and ~r per 100 iterations, so the list was invalid after
+  every step.
+* **Stopping.** The paper's rule (cap or nothing moves) is the default,
+  ``stop_on_stall=False``. READING item 7 measured that the cap is always
+  reached and that the overlap stalls early; ``stop_on_stall=True`` also ends
+  the loop when the mean nearest-neighbour overlap of the last
+  ``stall_window`` iterations has fallen by less than ``stall_tolerance``
+  (relative) against the window before. Measured (docs/twins.md): it stopped
+  after 300 iterations, 30x faster, with no significant shift of V, A, S or
+  sphericity against the cap (paired over 18 packings); the service-level
+  :class:`~stereotwin.twins.calibration.PackingParameters` default to it, this
+  function keeps the paper's rule.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from stereotwin.errors import ParameterError
+
+try:  # the fast, multi-threaded EDT (float32)
+    import edt as _edt
+except ImportError:  # pragma: no cover - edt is a declared dependency
+    _edt = None
+
+
+
+@dataclass
+class Packing:
+    """Result of :func:`pack_spheres`.
+
+    Attributes
+    ----------
+    centres_nm : ndarray, shape (n, 3), float64
+        Sphere centres in nm, ``(z, y, x)`` order, in the hull's frame (the
+        hull's star point at 0 when the hull came from :func:`voxelize_hull`).
+    r_sphere_nm : float
+        Sphere radius.
+    iterations : int
+        Iterations run.
+    stopped : str
+        ``"converged"`` (nothing moved), ``"max_iterations"`` or ``"stall"``.
+    guard_rejections : int
+        Moves rejected because they would have left ``P``.
+    moved : ndarray of int32, shape (iterations,)
+        Number of centres moved per iteration.
+    overlap_nm : ndarray of float32, shape (iterations,)
+        Summed nearest-neighbour overlap ``sum_i max(0, 2 r - |p_i - p_i'|)`` at
+        the start of each iteration, nm.
+    neighbour_rebuilds : int
+        Spatial trees built (one per Jacobi iteration).
+    """
+
+    centres_nm: np.ndarray
+    r_sphere_nm: float
+    iterations: int
+    stopped: str
+    guard_rejections: int
+    moved: np.ndarray
+    overlap_nm: np.ndarray
+    neighbour_rebuilds: int = 0
+    update: str = "jacobi"
+    n_from_volume: float = field(default=float("nan"))
+
+    @property
+    def n_spheres(self) -> int:
+        return int(self.centres_nm.shape[0])
+
+    def pair_overlaps_nm(self) -> np.ndarray:
+        """Overlap ``2 r - |p_i - p_j|`` of every overlapping pair (nm), shape (m,)."""
+        if self.n_spheres < 2:
+            return np.zeros(0)
+        tree = cKDTree(self.centres_nm)
+        pairs = tree.query_pairs(2.0 * self.r_sphere_nm, output_type="ndarray")
+        if pairs.size == 0:
+            return np.zeros(0)
+        d = np.linalg.norm(self.centres_nm[pairs[:, 0]] - self.centres_nm[pairs[:, 1]], axis=1)
+        return 2.0 * self.r_sphere_nm - d
+
+    def summary(self) -> dict:
+        ov = self.pair_overlaps_nm()
+        return {
+            "n_spheres": self.n_spheres,
+            "r_sphere_nm": self.r_sphere_nm,
+            "iterations": self.iterations,
+            "stopped": self.stopped,
+            "guard_rejections": self.guard_rejections,
+            "neighbour_rebuilds": self.neighbour_rebuilds,
+            "overlapping_pairs": int(ov.size),
+            "summed_overlap_nm": float(ov.sum()),
+            "update": self.update,
+        }
+
+
+def sphere_count(volume_nm3: float, r_sphere_nm: float, n_scale: float = 1.0) -> int:
+    """``n = round(n_scale * 3 V / (4 pi r^3))`` (§2.4; ``n_scale = 1`` is the paper's)."""
+    return int(round(n_scale * 3.0 * volume_nm3 / (4.0 * np.pi * r_sphere_nm**3)))
+
+
+def hull_distance_vox(hull_voxels: np.ndarray, parallel: int = 1) -> np.ndarray:
+    """Euclidean distance (voxel units, float32) of each voxel centre of ``P`` to the
+    nearest background voxel centre; 0 outside. Computed with the ``edt`` package."""
+    if _edt is not None:
+        return _edt.edt(np.ascontiguousarray(hull_voxels, dtype=bool), black_border=True,
+                        parallel=parallel)
+    from scipy.ndimage import distance_transform_edt
+
+    return distance_transform_edt(np.pad(hull_voxels, 1))[1:-1, 1:-1, 1:-1].astype(np.float32)
+
+
+def _uniform_points(hull: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+    """``n`` points uniform on the union of the hull's voxel cubes (voxel index units)."""
+    lo = np.array([np.flatnonzero(hull.any(axis=tuple(b for b in range(3) if b != a)))[[0, -1]]
+                   for a in range(3)])
+    out = np.empty((0, 3))
+    fill = max(hull.sum() / np.prod(lo[:, 1] - lo[:, 0] + 1), 1e-3)
+    while out.shape[0] < n:
+        m = int(1.3 * (n - out.shape[0]) / fill) + 16
+        p = rng.uniform(lo[:, 0] - 0.5, lo[:, 1] + 0.5, size=(m, 3))
+        idx = np.rint(p).astype(np.intp)
+        np.clip(idx, 0, np.array(hull.shape) - 1, out=idx)
+        ok = hull[idx[:, 0], idx[:, 1], idx[:, 2]]
+        out = np.concatenate([out, p[ok]])
+    return out[:n]
+
+
+class _Geometry:
+    """Distance-to-outside lookups on the hull grid (voxel units)."""
+
+    def __init__(self, hull, dist, nearest_outside, star_vox):
+        self.hull = np.ascontiguousarray(hull, dtype=bool)
+        self.shape = np.array(hull.shape)
+        self.dist = np.ascontiguousarray(dist, dtype=np.float32)
+        self.dist_flat = self.dist.reshape(-1)
+        self.hull_flat = self.hull.reshape(-1)
+        self.strides = np.array([hull.shape[1] * hull.shape[2], hull.shape[2], 1], dtype=np.intp)
+        self.mode = nearest_outside
+        self.star = np.asarray(star_vox, float)
+        self.feature = None
+        if nearest_outside == "feature":
+            from scipy.ndimage import distance_transform_edt
+
+            _, ind = distance_transform_edt(np.pad(self.hull, 1), return_indices=True)
+            self.feature = np.ascontiguousarray((ind[:, 1:-1, 1:-1, 1:-1] - 1).reshape(3, -1),
+                                                dtype=np.int32)
+        elif nearest_outside != "gradient":
+            raise ParameterError("nearest_outside must be 'gradient' or 'feature'")
+
+    def flat_index(self, p):
+        idx = np.rint(p).astype(np.intp)
+        return idx @ self.strides, idx
+
+    def inside(self, p):
+        idx = np.rint(p).astype(np.intp)
+        ok = np.all((idx >= 0) & (idx < self.shape), axis=1)
+        res = np.zeros(len(p), dtype=bool)
+        res[ok] = self.hull_flat[idx[ok] @ self.strides]
+        return res
+
+    def nearest_outside(self, flat, idx):
+        """Closest outside point (voxel units) of the voxel centres ``idx``."""
+        if self.mode == "feature":
+            return self.feature[:, flat].T.astype(np.float64)
+        df = self.dist_flat
+        s = self.strides
+        g = np.empty((flat.size, 3))
+        for a in range(3):
+            g[:, a] = df[flat + s[a]] - df[flat - s[a]]
+        gn = np.linalg.norm(g, axis=1)
+        bad = gn < 1e-6
+        if bad.any():  # on a ridge of the EDT: push towards the star point
+            v = self.star - idx[bad]
+            vn = np.linalg.norm(v, axis=1)
+            vn[vn == 0] = 1.0
+            g[bad] = v / vn[:, None]
+            gn[bad] = 1.0
+        d = df[flat]
+        return idx - (d / gn)[:, None] * g
+
+
+def pack_spheres(
+    hull_voxels: np.ndarray,
+    *,
+    voxel_size_nm: float,
+    r_sphere_nm: float,
+    n_spheres: int | None = None,
+    max_iterations: int = 10_000,
+    seed=None,
+    origin_nm=None,
+    n_scale: float = 1.0,
+    stop_on_stall: bool = False,
+    stall_window: int = 100,
+    stall_tolerance: float = 0.01,
+    update: str = "jacobi",
+    nearest_outside: str = "gradient",
+    distance_vox: np.ndarray | None = None,
+    parallel: int = 1,
+) -> Packing:
+    """Pack ``n`` overlapping spheres of radius ``r_sphere_nm`` in the hull (§2.2.2).
+
+    Parameters
+    ----------
+    hull_voxels : ndarray of bool, shape (nz, ny, nx)
+        The hull ``P`` (e.g. from :func:`voxelize_hull`), with at least one
+        empty voxel around it.
+    voxel_size_nm : float
+        Voxel side length, nm.
+    r_sphere_nm : float
+        Sphere radius ``r``, nm.
+    n_spheres : int, optional
+        Number of spheres; default ``round(n_scale * 3 V / (4 pi r^3))`` (§2.4)
+        with ``V`` the voxel-counted hull volume.
+    max_iterations : int
+        Iteration cap (the paper's 10,000).
+    seed : int, SeedSequence or Generator
+        Randomness of the initial uniform points.
+    origin_nm : array (3,), optional
+        Centre of voxel (0, 0, 0) in nm, ``(z, y, x)`` (as returned by
+        :func:`voxelize_hull`); default 0.
+    stop_on_stall, stall_window, stall_tolerance
+        Optional stall-based stopping rule (see module docstring).
+    update : {"jacobi", "gauss_seidel"}
+    nearest_outside : {"gradient", "feature"}
+    distance_vox : ndarray, optional
+        Precomputed :func:`hull_distance_vox` of the hull (reused across calls).
+    parallel : int
+        Threads for the distance transform.
+
+    Returns
+    -------
+    Packing
+    """
+    hull = np.asarray(hull_voxels, dtype=bool)
+    if hull.ndim != 3:
+        raise ParameterError("hull_voxels must be a 3D boolean array")
+    if not (voxel_size_nm > 0 and r_sphere_nm > 0):
+        raise ParameterError("voxel_size_nm and r_sphere_nm must be positive")
+    if max_iterations < 0:
+        raise ParameterError("max_iterations must be >= 0")
+    if update not in ("jacobi", "gauss_seidel"):
+        raise ParameterError("update must be 'jacobi' or 'gauss_seidel'")
+    if stall_window < 1 or not (stall_tolerance >= 0):
+        raise ParameterError("stall_window must be >= 1 and stall_tolerance >= 0")
+    if not hull.any():
+        raise ParameterError("the hull is empty")
+    if hull[0].any() or hull[-1].any() or hull[:, 0].any() or hull[:, -1].any() \
+            or hull[:, :, 0].any() or hull[:, :, -1].any():
+        hull = np.pad(hull, 1)
+        origin_shift = -1.0
+        if distance_vox is not None:
+            distance_vox = np.pad(distance_vox, 1)
+    else:
+        origin_shift = 0.0
+    v = float(voxel_size_nm)
+    origin = (np.zeros(3) if origin_nm is None else np.asarray(origin_nm, float)) + origin_shift * v
+    volume = float(hull.sum()) * v**3
+    n_from_volume = n_scale * 3.0 * volume / (4.0 * np.pi * r_sphere_nm**3)
+    if n_spheres is None:
+        n_spheres = int(round(n_from_volume))
+    n = int(n_spheres)
+    if n < 1:
+        raise ParameterError(
+            f"the hull (V = {volume:.3g} nm^3) holds fewer than one sphere of radius "
+            f"{r_sphere_nm} nm; choose a smaller r_sphere_nm")
+    rng = np.random.default_rng(seed)
+    dist = hull_distance_vox(hull, parallel) if distance_vox is None else distance_vox
+    star = -origin / v
+    geo = _Geometry(hull, dist, nearest_outside, star)
+    P = _uniform_points(hull, n, rng)
+    r = r_sphere_nm / v
+    runner = _jacobi if update == "jacobi" else _gauss_seidel
+    P, it, stopped, guard, moved, overlap, rebuilds = runner(
+        P, geo, r, max_iterations, stop_on_stall, stall_window, stall_tolerance)
+    return Packing(
+        centres_nm=origin + P * v,
+        r_sphere_nm=float(r_sphere_nm),
+        iterations=it,
+        stopped=stopped,
+        guard_rejections=guard,
+        moved=np.asarray(moved, dtype=np.int32),
+        overlap_nm=np.asarray(overlap, dtype=np.float32) * v,
+        neighbour_rebuilds=rebuilds,
+        update=update,
+        n_from_volume=float(n_from_volume),
+    )
+
+
+def _stalled(overlap, it, window, tol):
+    if it < 2 * window or it % window:
+        return False
+    cur = float(np.mean(overlap[it - window:it]))
+    prev = float(np.mean(overlap[it - 2 * window:it - window]))
+    return (prev - cur) <= tol * max(prev, 1e-12)
+
+
+def _jacobi(P, geo, r, max_it, stop_on_stall, window, tol):
+    """All centres move at once from the configuration at the start of the iteration."""
+    n = P.shape[0]
+    two_r = 2.0 * r
+    moved_hist = np.zeros(max_it, dtype=np.int32)
+    overlap_hist = np.zeros(max_it, dtype=np.float64)
+    guard = 0
+    builds = 0
+    r_cand = r + 1.0  # a voxel-centre distance differs from |p - x| by < sqrt(3)/2
+    stopped = "max_iterations"
+    it = 0
+    arange_n = np.arange(n)
+    while it < max_it:
+        # --- closest other centre p' (spatial tree, rebuilt every iteration) --
+        if n > 1:
+            tree = cKDTree(P, leafsize=16, balanced_tree=False, compact_nodes=False)
+            dd, ii = tree.query(P, k=2, distance_upper_bound=two_r)
+            builds += 1
+            first_is_self = ii[:, 0] == arange_n
+            nn = np.where(first_is_self, ii[:, 1], ii[:, 0])
+            nnd = np.where(first_is_self, dd[:, 1], dd[:, 0])
+            nn_close = nnd < two_r
+        else:
+            nn = np.zeros(n, dtype=np.intp)
+            nnd = np.full(n, np.inf)
+            nn_close = np.zeros(n, dtype=bool)
+        overlap_hist[it] = float(np.sum(two_r - nnd[nn_close]))
+        # --- closest outside point x (distance transform) ---------------------
+        flat, idx = geo.flat_index(P)
+        d = geo.dist_flat[flat]
+        cand = np.flatnonzero(d < r_cand)
+        step = np.zeros_like(P)
+        near = np.zeros(n, dtype=bool)
+        if cand.size:
+            x = geo.nearest_outside(flat[cand], idx[cand])
+            px = P[cand] - x
+            close = np.einsum("ij,ij->i", px, px) < r * r
+            c = cand[close]
+            near[c] = True
+            step[c] = 0.5 * px[close]  # p + (p - x)/2
+        push = np.flatnonzero(nn_close & ~near)
+        step[push] = 0.25 * (P[push] - P[nn[push]])  # p + (p - p')/4
+        near_idx = np.flatnonzero(near)
+        mi = np.concatenate([near_idx, push])
+        if mi.size == 0:
+            stopped = "converged"
+            break
+        newp = P[mi] + step[mi]
+        ok = geo.inside(newp)
+        guard += int(mi.size - np.count_nonzero(ok))
+        P[mi[ok]] = newp[ok]
+        moved_hist[it] = int(np.count_nonzero(ok))
+        it += 1
+        if stop_on_stall and _stalled(overlap_hist, it, window, tol):
+            stopped = "stall"
+            break
+    return P, it, stopped, guard, moved_hist[:it], overlap_hist[:it], builds
+
+
+def _gauss_seidel(P, geo, r, max_it, stop_on_stall, window, tol):
+    """Centres move one after another (index order), each seeing the latest positions."""
+    n = P.shape[0]
+    moved_hist, overlap_hist = [], []
+    guard = 0
+    stopped = "max_iterations"
+    it = 0
+    while it < max_it:
+        moved = 0
+        attempted = 0
+        overlap = 0.0
+        for i in range(n):
+            p = P[i]
+            if n > 1:
+                dv = p - P
+                d2 = np.einsum("ij,ij->i", dv, dv)
+                d2[i] = np.inf
+                j = int(np.argmin(d2))
+                nnd = np.sqrt(d2[j])
+            else:
+                nnd = np.inf
+            if nnd < 2 * r:
+                overlap += 2 * r - nnd
+            flat, idx = geo.flat_index(p[None])
+            step = None
+            if geo.dist_flat[flat[0]] < r + 1.0:
+                x = geo.nearest_outside(flat, idx)[0]
+                if np.sum((p - x) ** 2) < r * r:
+                    step = 0.5 * (p - x)  # p + (p - x)/2
+            if step is None and nnd < 2 * r:
+                step = 0.25 * (p - P[j])  # p + (p - p')/4
+            if step is None:
+                continue
+            attempted += 1
+            q = p + step
+            if geo.inside(q[None])[0]:
+                P[i] = q
+                moved += 1
+            else:
+                guard += 1
+        if attempted == 0:
+            stopped = "converged"
+            break
+        overlap_hist.append(overlap)
+        moved_hist.append(moved)
+        it += 1
+        if stop_on_stall and _stalled(np.asarray(overlap_hist), it, window, tol):
+            stopped = "stall"
+            break
+    return P, it, stopped, guard, moved_hist, overlap_hist, 0
