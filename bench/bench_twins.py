@@ -6,16 +6,22 @@
    adjunct erosion, which is the closing by the closed digital ball).
 2. One packing iteration (tree-based nearest neighbour, vectorised Jacobi step)
    vs the same step with a brute-force all-pairs nearest-neighbour search, on
-   the 30 nm hull at 0.102 nm (n ~ 840 spheres).
+   the 30 nm hull at 0.102 nm (n ~ 840 spheres); the fast loop vs the plain
+   loop it replaced (bit-identical, checked), and the cKDTree build + query alone
+   (the floor of an iteration).
 3. Wall time and peak memory (``ru_maxrss`` of a fresh subprocess) of one full
    twin (voxelise, pack 10,000 iterations, close, descriptors, mesh + GLB) of a
    30 nm and a 60 nm particle at 0.102 nm, against the budgets (3.6 s for
-   30 nm, 4 GB for 60 nm), with the time per stage.
+   30 nm, 4 GB for 60 nm; ratio and seconds over/under), with the time per
+   stage, ``--parallel`` EDT threads (default 2) and the library imports timed
+   apart; the 30 nm stall-rule twin is rebuilt with the plain packing loop and
+   must give identical voxels and descriptors.
 4. ``--equivalence``: the stall-based stopping rule against the paper's
    10,000-iteration cap on the same hulls and initial points (descriptor
    differences relative to the spread between packing seeds).
 
-Usage: ``python bench/bench_twins.py [--quick] [--equivalence] [--out bench/out]``.
+Usage: ``python bench/bench_twins.py [--quick] [--equivalence] [--parallel N] [--stall-60]
+[--skip-60] [--out bench/out]``.
 """
 
 from __future__ import annotations
@@ -135,10 +141,28 @@ def bench_packing_iteration(quick: bool) -> dict:
     pack_spheres(vox, voxel_size_nm=v, r_sphere_nm=R_SPHERE_NM, origin_nm=origin, seed=1,
                  max_iterations=0, distance_vox=dist)
     setup = time.perf_counter() - t0
+    # the fast loop and the plain loop it replaced (the same arithmetic, bit-identical),
+    # interleaved, best of 3, so that both see the same load
+    per_fast, per_plain = [], []
+    res = {}
+    for _ in range(3):
+        for upd, acc in (("jacobi", per_fast), ("jacobi_plain", per_plain)):
+            t0 = time.perf_counter()
+            res[upd] = pack_spheres(vox, voxel_size_nm=v, r_sphere_nm=R_SPHERE_NM,
+                                    origin_nm=origin, seed=1, max_iterations=its,
+                                    distance_vox=dist, update=upd)
+            acc.append((time.perf_counter() - t0 - setup) / its)
+    per_tree, per_plain = min(per_fast), min(per_plain)
+    identical = bool(np.array_equal(res["jacobi"].centres_nm, res["jacobi_plain"].centres_nm))
+    # the floor: the cKDTree build + k=2 query alone, on the same (jammed) centres
+    from scipy.spatial import cKDTree
+
+    Q = (pk.centres_nm - origin) / v
     t0 = time.perf_counter()
-    pack_spheres(vox, voxel_size_nm=v, r_sphere_nm=R_SPHERE_NM, origin_nm=origin, seed=1,
-                 max_iterations=its, distance_vox=dist)
-    per_tree = (time.perf_counter() - t0 - setup) / its
+    for _ in range(its):
+        cKDTree(Q, leafsize=16, balanced_tree=False, compact_nodes=False).query(
+            Q, k=2, distance_upper_bound=2 * R_SPHERE_NM / v)
+    per_query = (time.perf_counter() - t0) / its
     geo = _Geometry(vox, dist, "gradient", -origin / v)
     P = (pk.centres_nm - origin) / v
     r = R_SPHERE_NM / v
@@ -149,21 +173,35 @@ def bench_packing_iteration(quick: bool) -> dict:
     per_brute = (time.perf_counter() - t0) / nb
     return {"n_spheres": pk.n_spheres, "iterations_timed": its,
             "tree_iteration_ms": 1e3 * per_tree, "brute_force_iteration_ms": 1e3 * per_brute,
-            "speedup": per_brute / per_tree,
+            "plain_loop_iteration_ms": 1e3 * per_plain, "tree_query_ms": 1e3 * per_query,
+            "speedup": per_brute / per_tree, "speedup_vs_plain_loop": per_plain / per_tree,
+            "identical_to_plain_loop": identical,
             "tree_10k_iterations_s": 1e4 * per_tree}
 
 
 # --------------------------------------------------------------------------------------
-def run_one_twin(diameter_nm: float, max_iterations: int, stop_on_stall: bool) -> dict:
-    """Child process: one full twin; prints JSON with timings and ru_maxrss."""
+def run_one_twin(diameter_nm: float, max_iterations: int, stop_on_stall: bool,
+                 parallel: int = 2, check_plain: bool = False) -> dict:
+    """Child process: one full twin; prints JSON with timings and ru_maxrss.
+
+    The libraries are imported first and timed apart (``imports_s``: paid once per worker
+    process, not per twin). ``parallel`` threads for the distance transforms (the budget
+    is for one twin on this 2-core machine)."""
+    ti = time.perf_counter()
+    import skimage.measure  # noqa: F401
+    import trimesh  # noqa: F401
+    import fast_simplification  # noqa: F401
+
     from stereotwin.twins.descriptors3d import describe_mesh
     from stereotwin.twins.mesh import write_glb
     from stereotwin.twins.twin import build_twin
+    imports_s = time.perf_counter() - ti
 
     t0 = time.perf_counter()
     twin = build_twin(particle_radius_fn(diameter_nm), r_sphere_nm=R_SPHERE_NM,
                       delta_nm=DELTA_NM, voxel_size_nm=0.102, seed=7,
-                      max_iterations=max_iterations, stop_on_stall=stop_on_stall)
+                      max_iterations=max_iterations, stop_on_stall=stop_on_stall,
+                      parallel=parallel)
     t1 = time.perf_counter()
     mesh = twin.mesh(triangle_budget=100_000)
     with tempfile.TemporaryDirectory() as tmp:
@@ -171,7 +209,16 @@ def run_one_twin(diameter_nm: float, max_iterations: int, stop_on_stall: bool) -
     t2 = time.perf_counter()
     md = describe_mesh(mesh)
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024  # Linux: KiB
-    return {
+    plain = None
+    if check_plain:  # the same twin with the plain packing loop: must be bit-identical
+        ref = build_twin(particle_radius_fn(diameter_nm), r_sphere_nm=R_SPHERE_NM,
+                         delta_nm=DELTA_NM, voxel_size_nm=0.102, seed=7,
+                         max_iterations=max_iterations, stop_on_stall=stop_on_stall,
+                         parallel=parallel, packing_options={"update": "jacobi_plain"})
+        plain = {"identical_voxels": bool(np.array_equal(ref.voxels, twin.voxels)),
+                 "identical_descriptors": ref.descriptors == twin.descriptors,
+                 "pack_s": ref.timings_s["pack"]}
+    return {"imports_s": imports_s, "parallel": parallel, "plain_loop": plain,
         "diameter_nm": diameter_nm, "voxels": int(np.prod(twin.voxels.shape)),
         "n_spheres": twin.packing.n_spheres, "iterations": twin.packing.iterations,
         "stopped": twin.packing.stopped, "guard_rejections": twin.packing.guard_rejections,
@@ -181,9 +228,11 @@ def run_one_twin(diameter_nm: float, max_iterations: int, stop_on_stall: bool) -
     }
 
 
-def bench_full_twin(diameter_nm: float, max_iterations: int, stop_on_stall: bool) -> dict:
+def bench_full_twin(diameter_nm: float, max_iterations: int, stop_on_stall: bool,
+                    parallel: int = 2, check_plain: bool = False) -> dict:
     cmd = [sys.executable, str(Path(__file__).resolve()), "--twin", str(diameter_nm),
-           "--iterations", str(max_iterations)] + (["--stall"] if stop_on_stall else [])
+           "--iterations", str(max_iterations), "--parallel", str(parallel)] \
+        + (["--stall"] if stop_on_stall else []) + (["--check-plain"] if check_plain else [])
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     res = subprocess.run(cmd, capture_output=True, text=True, env=env, check=True)
     return json.loads(res.stdout.strip().splitlines()[-1])
@@ -254,9 +303,16 @@ def main(argv=None) -> int:
     ap.add_argument("--twin", type=float, help=argparse.SUPPRESS)
     ap.add_argument("--iterations", type=int, default=10_000, help=argparse.SUPPRESS)
     ap.add_argument("--stall", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--check-plain", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--parallel", type=int, default=2,
+                    help="threads for the distance transforms of a twin (default 2)")
+    ap.add_argument("--stall-60", action="store_true",
+                    help="60 nm twin with the stall rule (the peak memory does not depend "
+                         "on the iteration count; saves minutes)")
     args = ap.parse_args(argv)
     if args.twin:
-        print(json.dumps(run_one_twin(args.twin, args.iterations, args.stall)))
+        print(json.dumps(run_one_twin(args.twin, args.iterations, args.stall, args.parallel,
+                                      args.check_plain)))
         return 0
 
     results = {"machine": {"cpus": os.cpu_count(), "load_average_start": os.getloadavg()}}
@@ -265,31 +321,42 @@ def main(argv=None) -> int:
     print("packing iteration: tree vs brute force ...", flush=True)
     results["packing_iteration"] = bench_packing_iteration(args.quick)
     print("full twin 30 nm ...", flush=True)
-    results["twin_30nm"] = bench_full_twin(30.0, 10_000, False)
-    results["twin_30nm_stall"] = bench_full_twin(30.0, 10_000, True)
+    results["twin_30nm"] = bench_full_twin(30.0, 10_000, False, args.parallel)
+    results["twin_30nm_stall"] = bench_full_twin(30.0, 10_000, True, args.parallel,
+                                                 check_plain=True)
     if not args.skip_60:
         print("full twin 60 nm ...", flush=True)
-        results["twin_60nm"] = bench_full_twin(60.0, 10_000, False)
+        results["twin_60nm"] = bench_full_twin(60.0, 10_000, args.stall_60, args.parallel)
     if args.equivalence:
         print("stall rule vs cap ...", flush=True)
         results["stall_equivalence"] = bench_equivalence(
             4 if args.quick else 6, 3, 16.0 if args.quick else 20.0, 0.102)
 
     c, p = results["closing"], results["packing_iteration"]
-    t30 = results["twin_30nm"]
+    t30, t30s = results["twin_30nm"], results["twin_30nm_stall"]
+
+    def vs_budget(total_s):
+        d = total_s - BUDGET_30_S
+        return (f"{total_s / BUDGET_30_S:.2f}x budget ({'over' if d > 0 else 'under'} by "
+                f"{abs(d):.2f} s)")
+
     lines = [
         "| figure | this | baseline | ratio |",
         "|---|---|---|---|",
         f"| closing delta=2 nm, {c['grid']} voxels of 0.2 nm | {c['edt_closing_s']:.2f} s (EDT) "
         f"| {c['scipy_binary_closing_s']:.2f} s (binary_closing, {c['ball_elements']}-voxel ball) "
         f"| {c['speedup']:.0f}x faster, identical={c['identical_to_scipy']} |",
-        f"| packing iteration, n={p['n_spheres']} | {p['tree_iteration_ms']:.2f} ms (cKDTree) "
+        f"| packing iteration, n={p['n_spheres']} | {p['tree_iteration_ms']:.3f} ms (cKDTree) "
         f"| {p['brute_force_iteration_ms']:.2f} ms (all pairs) | {p['speedup']:.1f}x faster |",
-        f"| 30 nm twin, 10k iterations | {t30['total_s']:.1f} s | budget {BUDGET_30_S} s "
-        f"| {t30['total_s'] / BUDGET_30_S:.2f}x budget |",
-        f"| 30 nm twin, stall rule ({results['twin_30nm_stall']['iterations']} it.) "
-        f"| {results['twin_30nm_stall']['total_s']:.1f} s | budget {BUDGET_30_S} s "
-        f"| {results['twin_30nm_stall']['total_s'] / BUDGET_30_S:.2f}x budget |",
+        f"| packing iteration, n={p['n_spheres']} | {p['tree_iteration_ms']:.3f} ms (fast loop) "
+        f"| {p['plain_loop_iteration_ms']:.3f} ms (plain loop) | "
+        f"{p['speedup_vs_plain_loop']:.2f}x faster, identical={p['identical_to_plain_loop']} |",
+        f"| of which cKDTree build + k=2 query | {p['tree_query_ms']:.3f} ms | - | "
+        f"{p['tree_query_ms'] / p['tree_iteration_ms']:.0%} of the iteration |",
+        f"| 30 nm twin, 10k iterations | {t30['total_s']:.2f} s | budget {BUDGET_30_S} s "
+        f"| {vs_budget(t30['total_s'])} |",
+        f"| 30 nm twin, stall rule ({t30s['iterations']} it.) "
+        f"| {t30s['total_s']:.2f} s | budget {BUDGET_30_S} s | {vs_budget(t30s['total_s'])} |",
         f"| 30 nm twin peak memory | {t30['peak_rss_bytes'] / 2**30:.2f} GiB | - | - |",
     ]
     if "twin_60nm" in results:
@@ -297,16 +364,24 @@ def main(argv=None) -> int:
         lines += [
             f"| 60 nm twin peak memory | {t60['peak_rss_bytes'] / 2**30:.2f} GiB | budget 4 GiB "
             f"| {t60['peak_rss_bytes'] / BUDGET_60_BYTES:.2f}x budget |",
-            f"| 60 nm twin, 10k iterations | {t60['total_s']:.1f} s | - | - |",
+            f"| 60 nm twin, {t60['iterations']} iterations ({t60['stopped']}) "
+            f"| {t60['total_s']:.1f} s | - | - |",
         ]
     lines.append("")
     for name in ("twin_30nm", "twin_30nm_stall", "twin_60nm"):
         if name in results:
-            st = results[name]["stages_s"]
-            lines.append(f"{name} stages (s): " + ", ".join(f"{k} {v:.2f}" for k, v in st.items()))
-    if t30["total_s"] > BUDGET_30_S:
-        lines.append(f"30 nm budget missed by {t30['total_s'] - BUDGET_30_S:.1f} s "
-                     f"({100 * (t30['total_s'] / BUDGET_30_S - 1):.0f}%)")
+            t = results[name]
+            st = t["stages_s"]
+            lines.append(f"{name} stages (s, {t['parallel']} EDT threads): "
+                         + ", ".join(f"{k} {v:.2f}" for k, v in st.items())
+                         + f"; total {t['total_s']:.2f} (library imports {t['imports_s']:.2f} s "
+                           "once per process, not included)")
+    pl = t30s.get("plain_loop")
+    if pl:
+        lines.append(f"30 nm stall twin with the plain packing loop: identical voxels "
+                     f"{pl['identical_voxels']}, identical descriptors "
+                     f"{pl['identical_descriptors']} (pack {pl['pack_s']:.2f} s vs "
+                     f"{t30s['stages_s']['pack']:.2f} s)")
     if "twin_60nm" in results and results["twin_60nm"]["peak_rss_bytes"] > BUDGET_60_BYTES:
         over = results["twin_60nm"]["peak_rss_bytes"] - BUDGET_60_BYTES
         lines.append(f"60 nm memory budget missed by {over / 2**30:.2f} GiB")

@@ -175,6 +175,13 @@ def _halves(r):
     return r[..., :h], r[..., h:]
 
 
+def _diameters(r):
+    """``(ops, r_i + r_{i+kappa/2})``: the kappa/2 diameters through the origin, (..., kappa/2)."""
+    ops, r = _ops(r)
+    a, b = _halves(r)
+    return ops, a + b
+
+
 # ---------------------------------------------------------------------------------------
 # descriptors
 # ---------------------------------------------------------------------------------------
@@ -258,9 +265,8 @@ def min_diameter(r):
     (...) ndarray or Tensor
         Same unit as ``r``.
     """
-    ops, r = _ops(r)
-    a, b = _halves(r)
-    return ops.amin(a + b)
+    ops, d = _diameters(r)
+    return ops.amin(d)
 
 
 def max_diameter(r):
@@ -276,9 +282,8 @@ def max_diameter(r):
     (...) ndarray or Tensor
         Same unit as ``r``.
     """
-    ops, r = _ops(r)
-    a, b = _halves(r)
-    return ops.amax(a + b)
+    ops, d = _diameters(r)
+    return ops.amax(d)
 
 
 def elongation(r):
@@ -332,8 +337,7 @@ def describe(r, *, printed_circumference: bool = False) -> dict:
         'elongation' (dimensionless), 'area' (unit^2).
     """
     _, rr = _ops(r)
-    _halves(rr)  # fail early on odd kappa
-    d_min = min_diameter(rr)
+    d_min = min_diameter(rr)  # raises first on an odd kappa
     d_max = max_diameter(rr)
     return {
         "mean_radius": mean_radius(rr),

@@ -1172,9 +1172,7 @@ def read_image(
         assert hdr.reader is not None
         try:
             raw = hdr.reader(st)
-        except StereoTwinError:
-            raise
-        except MemoryError:
+        except (StereoTwinError, MemoryError):
             raise
         except Exception as e:
             if info.format in ("png", "jpeg"):

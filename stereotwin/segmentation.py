@@ -614,40 +614,10 @@ def _star_defect(mask: np.ndarray, centre: np.ndarray, n_rays: int, step_px: flo
 # --------------------------------------------------------------------------- core
 
 
-def _segment(
-    image,
-    pixel_size_nm,
-    *,
-    smoothing_sigma_px,
-    background_sigma_nm,
-    polarity,
-    min_area_nm2,
-    solidity_min,
-    core_depth_frac,
-    core_depth_min_px,
-    star_tolerance_px,
-    star_rays,
-    neighbour_gap_px,
-    edge,
-    local_k_sigma,
-    touch_k_sigma,
-    local_background_nm,
-    thickness_model,
-    thickness_misfit_max,
-    connectivity,
-    fill_holes,
-) -> Segmentation:
-    prep = _prepare(
-        image, pixel_size_nm, smoothing_sigma_px=smoothing_sigma_px,
-        background_sigma_nm=background_sigma_nm, polarity=polarity, min_area_nm2=min_area_nm2,
-        solidity_min=solidity_min, core_depth_frac=core_depth_frac,
-        core_depth_min_px=core_depth_min_px, star_tolerance_px=star_tolerance_px,
-        star_rays=star_rays, neighbour_gap_px=neighbour_gap_px, edge=edge,
-        local_k_sigma=local_k_sigma, touch_k_sigma=touch_k_sigma,
-        local_background_nm=local_background_nm, thickness_model=thickness_model,
-        thickness_misfit_max=thickness_misfit_max, connectivity=connectivity,
-        fill_holes=fill_holes,
-    )
+def _segment(image, pixel_size_nm, **parameters) -> Segmentation:
+    """The whole pipeline; ``parameters`` are the keyword arguments of :func:`_prepare`
+    (all of them: it has no defaults)."""
+    prep = _prepare(image, pixel_size_nm, **parameters)
     return _finish(prep, _measure(**prep["measure"]))
 
 

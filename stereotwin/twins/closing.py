@@ -27,6 +27,13 @@ closed digital ball. Lattice distances are ``sqrt(k)`` for integers ``k``;
 thresholds are placed between consecutive ``sqrt(k)`` so that float32 EDT
 values are classified exactly.
 
+Implementation: the thresholds are applied to *squared* EDTs (``edt.edtsq``),
+which on the unit lattice are integers held exactly in float32, so
+``EDT^2 <= floor(delta^2)`` (dilation) and ``EDT^2 > k`` (erosion) are exact
+integer tests, equivalent to the ``sqrt(k)`` thresholds above (tested) and
+free of the square roots; the masks are passed as uint8 views (the package's
+fastest input) with ``parallel`` threads.
+
 The grid is padded by ``ceil(delta / v) + 1`` voxels (READING item 9) so that
 the dilation is not clipped; the result is cropped back (the closing lies in
 the convex hull of ``B``).
@@ -68,12 +75,52 @@ def _edt_vox(mask: np.ndarray, parallel: int = 1, outside_false: bool = True) ->
     """EDT (voxel units, float32): distance of each True voxel to the nearest False voxel
     centre. ``outside_false``: voxels beyond the array count as False (else as True)."""
     if _edt is not None:
-        return _edt.edt(np.ascontiguousarray(mask, dtype=bool), black_border=outside_false,
-                        parallel=parallel)
+        return _edt.edt(_as_u8(mask), black_border=outside_false, parallel=parallel)
     from scipy.ndimage import distance_transform_edt
 
     padded = np.pad(mask, 1, constant_values=not outside_false)
     return distance_transform_edt(padded)[1:-1, 1:-1, 1:-1].astype(np.float32)
+
+
+def _as_u8(mask: np.ndarray) -> np.ndarray:
+    """A C-contiguous uint8 view (no copy for a contiguous bool array): the ``edt``
+    package's fastest input (measured ~25% faster than bool, which it converts)."""
+    m = np.ascontiguousarray(mask)
+    if m.dtype == bool:
+        return m.view(np.uint8)
+    return (m != 0).view(np.uint8)
+
+
+def _edtsq_vox(mask: np.ndarray, parallel: int = 1, outside_false: bool = True) -> np.ndarray:
+    """Squared EDT (voxel units^2, float32) of ``mask``, like :func:`_edt_vox`.
+
+    On the unit lattice the squared distances are integers (< 2**24 for any grid that
+    fits in memory, so float32 holds them exactly); thresholds on them are exact and
+    need no square root."""
+    if _edt is not None:
+        return _edt.edtsq(_as_u8(mask), black_border=outside_false, parallel=parallel)
+    from scipy.ndimage import distance_transform_edt
+
+    padded = np.pad(mask, 1, constant_values=not outside_false)
+    d = distance_transform_edt(padded)[1:-1, 1:-1, 1:-1]
+    return np.rint(d * d).astype(np.float32)
+
+
+def dilation_threshold_sq(delta_vox: float) -> int:
+    """Squared-EDT threshold ``k``: ``EDT^2 <= k  <=>  |k| <= delta`` on the lattice
+    (equivalent to :func:`dilation_threshold_vox` on the EDT)."""
+    return int(math.floor(delta_vox * delta_vox + 1e-9))
+
+
+def erosion_threshold_sq(delta_vox: float, erosion: str = "paper") -> int:
+    """Squared-EDT threshold ``k``: a voxel survives iff ``EDT^2 > k`` (equivalent to
+    :func:`erosion_threshold_vox` on the EDT); ``-1`` keeps every voxel."""
+    d2 = delta_vox * delta_vox
+    if erosion == "paper":
+        return int(math.ceil(d2 - 1e-9)) - 1  # survive iff EDT^2 >= ceil(delta^2)
+    if erosion == "adjunct":
+        return int(math.floor(d2 + 1e-9))  # survive iff EDT^2 > floor(delta^2)
+    raise ParameterError("erosion must be 'paper' or 'adjunct'")
 
 
 def _lattice_threshold(k: int) -> float:
@@ -112,8 +159,9 @@ def dilate_voxels(voxels: np.ndarray, delta_nm: float, *, voxel_size_nm: float,
     x = np.asarray(voxels, dtype=bool)
     if delta_nm == 0:
         return x.copy()
-    dist = _edt_vox(~x, parallel, outside_false=False)
-    return x | (dist <= dilation_threshold_vox(delta_nm / voxel_size_nm))
+    # squared distance to the nearest voxel of B (0 on B itself, so B is included)
+    sq = _edtsq_vox(~x, parallel, outside_false=False)
+    return sq <= dilation_threshold_sq(delta_nm / voxel_size_nm)
 
 
 def erode_voxels(voxels: np.ndarray, delta_nm: float, *, voxel_size_nm: float,
@@ -121,10 +169,10 @@ def erode_voxels(voxels: np.ndarray, delta_nm: float, *, voxel_size_nm: float,
     """``e_delta``: voxels whose nearest outside voxel centre is at ``>= delta`` (same shape)."""
     _check(delta_nm, voxel_size_nm)
     x = np.asarray(voxels, dtype=bool)
-    t = erosion_threshold_vox(delta_nm / voxel_size_nm, erosion)
-    if t < 0:
+    k = erosion_threshold_sq(delta_nm / voxel_size_nm, erosion)
+    if k < 0:
         return x.copy()
-    return _edt_vox(x, parallel) > t
+    return _edtsq_vox(x, parallel) > k
 
 
 def close_voxels(voxels: np.ndarray, delta_nm: float, *, voxel_size_nm: float,
@@ -210,8 +258,10 @@ def rasterize_balls(centres_vox: np.ndarray, radius_vox: float, shape, *,
         np.clip(x1, -1, nx - 1, out=x1)
         ok &= x1 >= x0
         base = (iz[ok] * ny + iy[ok]) * (nx + 1)
-        np.add.at(flat, base + x0[ok], 1)
-        np.add.at(flat, base + x1[ok] + 1, -1)
+        # a value array of the target dtype takes numpy's fast ufunc.at path (~15x)
+        ones = np.ones(base.size, dtype=np.int16)
+        np.add.at(flat, base + x0[ok], ones)
+        np.add.at(flat, base + x1[ok] + 1, -ones)
     out = np.empty((nz, ny, nx), dtype=bool)
     for z0 in range(0, nz, 32):
         z1 = min(nz, z0 + 32)

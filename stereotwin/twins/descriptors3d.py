@@ -99,8 +99,19 @@ def configuration_histogram(voxels: np.ndarray, slab: int = 64) -> np.ndarray:
         a = s[:, :, :-1] | (s[:, :, 1:] << 1)
         b = a[:, :-1, :] | (a[:, 1:, :] << 2)
         c = b[:-1] | (b[1:] << 4)
-        hist += np.bincount(c.reshape(-1), minlength=256)
+        hist += _byte_histogram(c.reshape(-1))
     return hist
+
+
+def _byte_histogram(c: np.ndarray) -> np.ndarray:
+    """``np.bincount(c, minlength=256)`` of a uint8 array, counted two bytes at a time
+    (a little-endian uint16 view, 65536 bins folded back): half the elements, ~2x faster."""
+    m = c.size // 2 * 2
+    h = np.bincount(c[:m].view("<u2"), minlength=65536).reshape(256, 256)  # [high, low]
+    out = h.sum(axis=0) + h.sum(axis=1)
+    if m < c.size:
+        out[c[-1]] += 1
+    return out
 
 
 def surface_area_nm2(voxels: np.ndarray, voxel_size_nm: float) -> float:

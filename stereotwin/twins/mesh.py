@@ -56,6 +56,28 @@ def auto_step(surface_area_nm2: float, voxel_size_nm: float, triangle_budget: in
     return max(1, int(math.floor(math.sqrt(max(est, 1.0) / max(triangle_budget, 1)))))
 
 
+def block_counts(voxels: np.ndarray, s: int) -> np.ndarray:
+    """Number of set voxels (uint16) in each ``s^3`` block of the zero-padded grid.
+
+    Summed axis by axis with strided slices (each pass shrinks the array by ``s``): the
+    same integers as ``reshape(...).sum(axis=(1, 3, 5))``, ~5x faster (a multi-axis
+    reduction of a 6D view is a slow strided loop)."""
+    x = np.asarray(voxels, dtype=bool)
+    shape = [-(-n // s) * s for n in x.shape]
+    padded = np.zeros(shape, dtype=np.uint16 if s**3 > 255 else np.uint8)
+    padded[: x.shape[0], : x.shape[1], : x.shape[2]] = x
+    a = padded
+    for axis in range(3):
+        sl = [slice(None)] * 3
+        sl[axis] = slice(0, None, s)
+        acc = a[tuple(sl)].copy()
+        for k in range(1, s):
+            sl[axis] = slice(k, None, s)
+            acc += a[tuple(sl)]
+        a = acc
+    return a.astype(np.uint16, copy=False)
+
+
 def voxels_to_mesh(
     voxels: np.ndarray,
     *,
@@ -105,12 +127,7 @@ def voxels_to_mesh(
         field = np.pad(x, 1).astype(np.float32)
         first_centre = origin - v
     else:
-        shape = [-(-n // s) * s for n in x.shape]
-        padded = np.zeros(shape, dtype=np.uint8)
-        padded[: x.shape[0], : x.shape[1], : x.shape[2]] = x
-        counts = padded.reshape(shape[0] // s, s, shape[1] // s, s, shape[2] // s, s).sum(
-            axis=(1, 3, 5), dtype=np.uint16)
-        del padded
+        counts = block_counts(x, s)
         field = counts.astype(np.float32) / float(s**3)
         field = np.pad(field, 1)
         first_centre = origin + (s - 1) / 2.0 * v - s * v

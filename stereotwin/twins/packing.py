@@ -41,7 +41,13 @@ Choices where the paper is silent (READING item 7):
   nearest neighbour farther than ``2 r`` does not move a centre). A Verlet
   list was tried and dropped: in the jammed regime every centre moves by
   ~r/3 per iteration and ~r per 100 iterations, so the list was invalid after
-  every step.
+  every step. A uniform cell grid (cell 2r, 27 cells) in numpy was estimated
+  and not built: ~52 candidates per centre against ~8 true neighbours within
+  2r, i.e. ~44k gathered pair distances per iteration, more than the tree's
+  0.45-0.65 ms. The tree query is the floor of an iteration (3/4-4/5 of it); the rest
+  of :func:`_jacobi` touches only the centres that move and carries their
+  voxel index from the guard to the next iteration (bit-identical to the
+  plain loop, tested).
 * **Stopping.** The paper's rule (cap or nothing moves) is the default,
   ``stop_on_stall=False``. READING item 7 measured that the cap is always
   reached and that the overlap stalls early; ``stop_on_stall=True`` also ends
@@ -146,8 +152,9 @@ def hull_distance_vox(hull_voxels: np.ndarray, parallel: int = 1) -> np.ndarray:
     """Euclidean distance (voxel units, float32) of each voxel centre of ``P`` to the
     nearest background voxel centre; 0 outside. Computed with the ``edt`` package."""
     if _edt is not None:
-        return _edt.edt(np.ascontiguousarray(hull_voxels, dtype=bool), black_border=True,
-                        parallel=parallel)
+        # a uint8 view of the bool grid: the edt package's fastest input (no conversion)
+        return _edt.edt(np.ascontiguousarray(hull_voxels, dtype=bool).view(np.uint8),
+                        black_border=True, parallel=parallel)
     from scipy.ndimage import distance_transform_edt
 
     return distance_transform_edt(np.pad(hull_voxels, 1))[1:-1, 1:-1, 1:-1].astype(np.float32)
@@ -190,6 +197,20 @@ class _Geometry:
                                                 dtype=np.int32)
         elif nearest_outside != "gradient":
             raise ParameterError("nearest_outside must be 'gradient' or 'feature'")
+        # precomputed for the fast path (:meth:`flat_clipped`, :meth:`nearest_outside`)
+        self.strides_f = self.strides.astype(np.float64)
+        self.hi_f = (self.shape - 1).astype(np.float64)
+        self.offsets6 = np.array([self.strides[0], -self.strides[0], self.strides[1],
+                                  -self.strides[1], self.strides[2], -self.strides[2]],
+                                 dtype=np.intp)
+
+    def flat_clipped(self, p):
+        """Flat index of the voxel nearest to each point, positions off the grid clipped
+        onto its faces. The faces are empty voxels of ``P`` (:func:`pack_spheres` pads the
+        hull otherwise), so ``hull_flat[flat_clipped(p)]`` equals :meth:`inside`."""
+        q = np.rint(p)
+        np.clip(q, 0.0, self.hi_f, out=q)
+        return (q @ self.strides_f).astype(np.intp)  # exact: integers < 2**53
 
     def flat_index(self, p):
         idx = np.rint(p).astype(np.intp)
@@ -207,10 +228,9 @@ class _Geometry:
         if self.mode == "feature":
             return self.feature[:, flat].T.astype(np.float64)
         df = self.dist_flat
-        s = self.strides
-        g = np.empty((flat.size, 3))
-        for a in range(3):
-            g[:, a] = df[flat + s[a]] - df[flat - s[a]]
+        # central differences in float32 (as the EDT), one gather for the six neighbours
+        nb = df[flat[:, None] + self.offsets6]
+        g = (nb[:, 0::2] - nb[:, 1::2]).astype(np.float64)
         gn = np.linalg.norm(g, axis=1)
         bad = gn < 1e-6
         if bad.any():  # on a ridge of the EDT: push towards the star point
@@ -265,6 +285,8 @@ def pack_spheres(
     stop_on_stall, stall_window, stall_tolerance
         Optional stall-based stopping rule (see module docstring).
     update : {"jacobi", "gauss_seidel"}
+        (``"jacobi_plain"``: the first, slower implementation of the Jacobi loop with
+        the same arithmetic; for the bit-identity test and the bench only.)
     nearest_outside : {"gradient", "feature"}
     distance_vox : ndarray, optional
         Precomputed :func:`hull_distance_vox` of the hull (reused across calls).
@@ -282,7 +304,8 @@ def pack_spheres(
         raise ParameterError("voxel_size_nm and r_sphere_nm must be positive")
     if max_iterations < 0:
         raise ParameterError("max_iterations must be >= 0")
-    if update not in ("jacobi", "gauss_seidel"):
+    if update not in ("jacobi", "gauss_seidel", "jacobi_plain"):
+        # (jacobi_plain is private: the reference loop)
         raise ParameterError("update must be 'jacobi' or 'gauss_seidel'")
     if stall_window < 1 or not (stall_tolerance >= 0):
         raise ParameterError("stall_window must be >= 1 and stall_tolerance >= 0")
@@ -313,7 +336,8 @@ def pack_spheres(
     geo = _Geometry(hull, dist, nearest_outside, star)
     P = _uniform_points(hull, n, rng)
     r = r_sphere_nm / v
-    runner = _jacobi if update == "jacobi" else _gauss_seidel
+    runner = {"jacobi": _jacobi, "jacobi_plain": _jacobi_plain,
+              "gauss_seidel": _gauss_seidel}[update]
     P, it, stopped, guard, moved, overlap, rebuilds = runner(
         P, geo, r, max_iterations, stop_on_stall, stall_window, stall_tolerance)
     return Packing(
@@ -339,7 +363,102 @@ def _stalled(overlap, it, window, tol):
 
 
 def _jacobi(P, geo, r, max_it, stop_on_stall, window, tol):
-    """All centres move at once from the configuration at the start of the iteration."""
+    """All centres move at once from the configuration at the start of the iteration.
+
+    Per iteration: one ``cKDTree`` build + ``k=2`` query (the floor: 0.45-0.65 ms for
+    843 centres, 3/4 to 4/5 of the iteration, bench), then only the centres that move are touched:
+    the boundary rule on the candidates within ``r + 1`` voxels of the outside (~10% in
+    the jammed regime), the neighbour rule on the rest, the guard and the flat voxel
+    index of the new positions in one pass (the index is carried over to the next
+    iteration instead of being recomputed). Same floating-point operations as
+    :func:`_jacobi_plain`, so the trajectory is bit-identical (tested).
+    """
+    n = P.shape[0]
+    two_r = 2.0 * r
+    r2 = r * r
+    moved_hist = np.zeros(max_it, dtype=np.int32)
+    overlap_hist = np.zeros(max_it, dtype=np.float64)
+    guard = 0
+    builds = 0
+    r_cand = r + 1.0  # a voxel-centre distance differs from |p - x| by < sqrt(3)/2
+    stopped = "max_iterations"
+    it = 0
+    arange_n = np.arange(n)
+    empty_i = np.zeros(0, dtype=np.intp)
+    empty_p = np.zeros((0, 3))
+    df = geo.dist_flat
+    hull_flat = geo.hull_flat
+    flat = geo.flat_clipped(P)  # voxel of each centre (all inside P)
+    while it < max_it:
+        # --- closest other centre p' (spatial tree, rebuilt every iteration) --
+        if n > 1:
+            tree = cKDTree(P, leafsize=16, balanced_tree=False, compact_nodes=False)
+            dd, ii = tree.query(P, k=2, distance_upper_bound=two_r)
+            builds += 1
+            nn = ii[:, 1]
+            nnd = dd[:, 1]
+            swap = ii[:, 0] != arange_n  # a coincident centre listed before the point itself
+            if swap.any():
+                nn = np.where(swap, ii[:, 0], nn)
+                nnd = np.where(swap, dd[:, 0], nnd)
+            nn_close = nnd < two_r
+        else:
+            nn = np.zeros(n, dtype=np.intp)
+            nnd = np.full(n, np.inf)
+            nn_close = np.zeros(n, dtype=bool)
+        overlap_hist[it] = float(np.sum(two_r - nnd[nn_close]))
+        # --- closest outside point x (distance transform), candidates only ----
+        cand = np.flatnonzero(df[flat] < r_cand)
+        c = empty_i
+        new_near = empty_p
+        if cand.size:
+            pc = P[cand]
+            x = geo.nearest_outside(flat[cand], np.rint(pc).astype(np.intp))
+            px = pc - x
+            close = np.einsum("ij,ij->i", px, px) < r2
+            if close.any():
+                c = cand[close]
+                new_near = pc[close] + 0.5 * px[close]  # p + (p - x)/2
+        if c.size:
+            sel = nn_close.copy()
+            sel[c] = False
+            push = np.flatnonzero(sel)
+        else:
+            push = np.flatnonzero(nn_close)
+        pp = P[push]
+        new_push = pp + 0.25 * (pp - P[nn[push]])  # p + (p - p')/4
+        if c.size == 0 and push.size == 0:
+            stopped = "converged"
+            break
+        if c.size:
+            mi = np.concatenate([c, push])
+            newp = np.concatenate([new_near, new_push])
+        else:
+            mi, newp = push, new_push
+        # --- guard: reject moves that leave P ----------------------------------
+        nflat = geo.flat_clipped(newp)
+        ok = hull_flat[nflat]
+        n_ok = int(np.count_nonzero(ok))
+        if n_ok == mi.size:
+            P[mi] = newp
+            flat[mi] = nflat
+        else:
+            guard += int(mi.size - n_ok)
+            keep = mi[ok]
+            P[keep] = newp[ok]
+            flat[keep] = nflat[ok]
+        moved_hist[it] = n_ok
+        it += 1
+        if stop_on_stall and _stalled(overlap_hist, it, window, tol):
+            stopped = "stall"
+            break
+    return P, it, stopped, guard, moved_hist[:it], overlap_hist[:it], builds
+
+
+def _jacobi_plain(P, geo, r, max_it, stop_on_stall, window, tol):
+    """Reference Jacobi loop (the first implementation): the same arithmetic as
+    :func:`_jacobi` with full-size temporaries; kept for the bit-identity test and
+    the bench (``update="jacobi_plain"`` is not public)."""
     n = P.shape[0]
     two_r = 2.0 * r
     moved_hist = np.zeros(max_it, dtype=np.int32)

@@ -15,8 +15,10 @@ Method (fast, no per-voxel evaluation of the 49 spherical harmonics):
    only the radial shell in between looks up ``r`` at its direction by bilinear
    interpolation in the table (periodic in ``phi``). Within the shell, blocks of
    4^3 voxels that a Lipschitz bound places entirely on one side of the surface
-   are filled at once, so that only a thin band around the surface is looked up
-   voxel by voxel (same result as a per-voxel lookup, tested).
+   are filled at once; undecided blocks are halved (4 -> 2 voxels, the same
+   bound with the children's half diagonal), so that only a band of 2^3 boxes
+   around the surface is looked up voxel by voxel (same result as a per-voxel
+   lookup, tested; 30 nm at 0.102 nm: ~5x faster than one level of 4^3 blocks).
 
 Because a bilinear interpolant is a convex combination of table entries,
 ``r_min``/``r_max`` of the table bound the interpolated function exactly, so
@@ -216,6 +218,38 @@ def _lipschitz_nm_per_rad(table: RadiusTable) -> float:
     return float(np.hypot(lt, lp))
 
 
+def _block_state(table, cz, cy, cx, h, lip, rho=None):
+    """State of boxes with centres ``(cz, cy, cx)`` nm and half diagonal ``h`` nm:
+    1 (every voxel centre inside), 0 (every one outside) or 2 (undecided). A box whose
+    centre has margin ``|r(c/|c|) - |c|| > h (1 + L / (|c| - h))`` cannot be cut by the
+    surface (``L`` bounds the interpolant's spherical gradient)."""
+    rb = np.sqrt(cz * cz + cy * cy + cx * cx) if rho is None else rho
+    safe = np.where(rb > 0, rb, 1.0)
+    theta = np.arccos(np.clip(cz / safe, -1.0, 1.0))
+    phi = np.arctan2(cy, cx)
+    margin = table.interpolate(theta, phi) - rb
+    rho_lo = rb - h
+    tol = np.where(rho_lo > 0, h * (1.0 + lip / np.maximum(rho_lo, 1e-12)), np.inf)
+    st = np.full(rb.shape, 2, dtype=np.int8)
+    st[margin > tol] = 1
+    st[margin < -tol] = 0
+    return st
+
+
+def _fill_boxes(out_flat, shape, kz, ky, kx, s):
+    """Set the ``s^3`` voxels of the boxes starting at ``(kz, ky, kx)`` (clipped)."""
+    off = np.arange(s)
+    ez, ey, ex = (o.reshape(-1) for o in np.meshgrid(off, off, off, indexing="ij"))
+    per = max(1, 2_000_000 // s**3)
+    for s0 in range(0, kz.size, per):
+        sl = slice(s0, s0 + per)
+        iz = (kz[sl, None] + ez[None]).reshape(-1)
+        iy = (ky[sl, None] + ey[None]).reshape(-1)
+        ix = (kx[sl, None] + ex[None]).reshape(-1)
+        keep = (iz < shape[0]) & (iy < shape[1]) & (ix < shape[2])
+        out_flat[(iz[keep] * shape[1] + iy[keep]) * shape[2] + ix[keep]] = True
+
+
 def voxelize_hull(
     radius_fn,
     *,
@@ -283,28 +317,49 @@ def voxelize_hull(
     shell = (rho + h >= r_min) & (rho - h <= r_max)
     sz, sy, sx = np.nonzero(shell)
     if sz.size:
-        rb = rho[sz, sy, sx]
-        safe = np.where(rb > 0, rb, 1.0)
-        theta = np.arccos(np.clip(CZ[sz, sy, sx] / safe, -1.0, 1.0))
-        phi = np.arctan2(CY[sz, sy, sx], CX[sz, sy, sx])
-        margin = table.interpolate(theta, phi) - rb
-        rho_lo = rb - h
-        tol = np.where(rho_lo > 0, h * (1.0 + lip / np.maximum(rho_lo, 1e-12)), np.inf)
-        st = np.full(sz.size, 2, dtype=np.int8)
-        st[margin > tol] = 1
-        st[margin < -tol] = 0
-        state[sz, sy, sx] = st
-    full = np.repeat(np.repeat(np.repeat(state == 1, block, 0), block, 1), block, 2)
-    out = np.ascontiguousarray(full[: shape[0], : shape[1], : shape[2]])
+        state[sz, sy, sx] = _block_state(table, CZ[sz, sy, sx], CY[sz, sy, sx],
+                                         CX[sz, sy, sx], h, lip, rho[sz, sy, sx])
+    del CZ, CY, CX, rho, shell
+    # inside blocks: one broadcast copy (no intermediate repeats)
+    inside = (state == 1)[:, None, :, None, :, None]
+    full = np.broadcast_to(inside, (nb[0], block, nb[1], block, nb[2], block)).reshape(
+        nb[0] * block, nb[1] * block, nb[2] * block)
+    out = np.empty(shape, dtype=bool)  # a writable copy (block=1 reshapes to a view)
+    out[...] = full[: shape[0], : shape[1], : shape[2]]
+    del full
+    out_flat = out.reshape(-1)
+    # first voxel index of each uncertain box; halve the boxes while they are >= 4 and
+    # even (the same bound with the children's half diagonal), so that only a band of
+    # boxes of 2 (or ``block``, if odd) voxels around the surface is evaluated per voxel
     bz, by, bx = np.nonzero(state == 2)
-    off = np.arange(block)
-    oz, oy, ox = (o.reshape(-1) for o in np.meshgrid(off, off, off, indexing="ij"))
-    per = max(1, 2_000_000 // block**3)  # blocks per chunk: bounded temporaries
-    for s0 in range(0, bz.size, per):
+    oz, oy, ox = bz * block, by * block, bx * block
+    s = block
+    while s >= 4 and s % 2 == 0 and oz.size:
+        hs = s // 2
+        d = np.array([0, hs])
+        dz, dy, dx = (a.reshape(-1) for a in np.meshgrid(d, d, d, indexing="ij"))
+        kz = (oz[:, None] + dz[None]).reshape(-1)
+        ky = (oy[:, None] + dy[None]).reshape(-1)
+        kx = (ox[:, None] + dx[None]).reshape(-1)
+        on = (kz < shape[0]) & (ky < shape[1]) & (kx < shape[2])
+        kz, ky, kx = kz[on], ky[on], kx[on]
+        half = (hs - 1) / 2.0
+        st = _block_state(table, (lo[0] + kz + half) * v, (lo[1] + ky + half) * v,
+                          (lo[2] + kx + half) * v, half * np.sqrt(3.0) * v, lip)
+        fill = st == 1
+        if fill.any():
+            _fill_boxes(out_flat, shape, kz[fill], ky[fill], kx[fill], hs)
+        unsure = st == 2
+        oz, oy, ox = kz[unsure], ky[unsure], kx[unsure]
+        s = hs
+    off = np.arange(s)
+    ez, ey, ex = (o.reshape(-1) for o in np.meshgrid(off, off, off, indexing="ij"))
+    per = max(1, 2_000_000 // s**3)  # boxes per chunk: bounded temporaries
+    for s0 in range(0, oz.size, per):
         sl = slice(s0, s0 + per)
-        iz = (bz[sl, None] * block + oz[None]).reshape(-1)
-        iy = (by[sl, None] * block + oy[None]).reshape(-1)
-        ix = (bx[sl, None] * block + ox[None]).reshape(-1)
+        iz = (oz[sl, None] + ez[None]).reshape(-1)
+        iy = (oy[sl, None] + ey[None]).reshape(-1)
+        ix = (ox[sl, None] + ex[None]).reshape(-1)
         keep = (iz < shape[0]) & (iy < shape[1]) & (ix < shape[2])
         iz, iy, ix = iz[keep], iy[keep], ix[keep]
         pz = (lo[0] + iz) * v
@@ -314,5 +369,6 @@ def voxelize_hull(
         safe = np.where(rr > 0, rr, 1.0)
         theta = np.arccos(np.clip(pz / safe, -1.0, 1.0))
         phi = np.arctan2(py, px)
-        out[iz, iy, ix] = (rr <= table.interpolate(theta, phi)) | (rr < r_min)
+        out_flat[(iz * shape[1] + iy) * shape[2] + ix] = \
+            (rr <= table.interpolate(theta, phi)) | (rr < r_min)
     return out, origin
