@@ -23,6 +23,8 @@ _SUBMODULES = {
     "descriptors2d",
     "outline",
     "synthetic",
+    "hull",
+    "twins",
 }
 
 

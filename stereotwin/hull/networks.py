@@ -1,0 +1,185 @@
+"""The generator (``def.neu.net``) and the discriminator (``def.dis.net``) networks.
+
+Generator
+---------
+``f = L4 o ReLU3 o BN3 o L3 o ReLU2 o BN2 o L2 o ReLU1 o BN1 o L1`` (``def.neu.net``) with
+sizes 49 -> 64 -> 128 -> 256 -> 49 (Table ``tab:fcsh_generator_architecture``): 3,328 +
+8,576 + 33,536 + 12,593 = 58,033 trainable parameters (BatchNorm's running statistics are
+buffers, not parameters). PyTorch's default initialisation is kept (the paper gives none);
+READING item 15 notes that the last layer then starts near zero, so the first radii are tiny
+or negative until the losses inflate the hulls.
+
+Discriminator
+-------------
+``D = MEAN19 o Conv18 o CB15 o MaxPool14 o CB11 o CB8 o MaxPool7 o CB4 o CB1`` with
+``CB_i = ReLU o BN o Conv_i`` (``def.dis.net``): 1D convolutions of kernel 3 with periodic
+(circular) padding, BatchNorm1d, ReLU, two max-pools of kernel 2 and stride 2, a final
+convolution (kernel 3, periodic) to one channel and the mean over the remaining angles.
+
+The figure with the channel counts is missing (READING item 4). We use the channel
+sequence of the six convolutions ``1 -> 4 -> 4 -> 8 -> 8 -> 16 -> 1`` (parameter
+``channels``, default :data:`DEFAULT_DISCRIMINATOR_CHANNELS`): the two blocks before each
+pool share their width and the width doubles after each pool (the usual CNN pattern the
+text cites: fewer angles, more channels), reaching 16 in CB15 as the text says; Conv18 maps
+to one channel so that MEAN19 returns one scalar per radius function. At ``kappa = 16`` the
+angular sizes are 16, 16, 8, 8, 8, 4, 4, 4 and the network has 901 trainable parameters.
+``kappa`` must be divisible by 4. Convolution, ReLU, BatchNorm and mean are equivariant or
+invariant under cyclic shifts, so D is invariant under rotations by multiples of
+``4 * 2 pi / kappa`` and nearly so otherwise (the pools break full invariance).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from .harmonics import N_COEFFS
+
+__all__ = ["GENERATOR_SIZES", "DEFAULT_DISCRIMINATOR_CHANNELS", "Generator", "Discriminator",
+           "GroupedBatchNorm1d", "count_trainable_parameters"]
+
+#: ``s_0 .. s_4`` of Table ``tab:fcsh_generator_architecture``.
+GENERATOR_SIZES = (N_COEFFS, 64, 128, 256, N_COEFFS)
+#: Input channel and output channels of Conv1, Conv4, Conv8, Conv11, Conv15, Conv18.
+DEFAULT_DISCRIMINATOR_CHANNELS = (1, 4, 4, 8, 8, 16, 1)
+
+
+def count_trainable_parameters(module: nn.Module) -> int:
+    """Number of trainable scalar parameters of ``module``."""
+    return sum(p.numel() for p in module.parameters() if p.requires_grad)
+
+
+class GroupedBatchNorm1d(nn.BatchNorm1d):
+    """``BatchNorm1d`` on channels-last input whose batch statistics can be taken per group.
+
+    ``forward(x, groups=g)`` takes ``x`` of shape ``(g * n, C)`` or ``(g * n, L, C)``
+    (channels *last*, unlike ``nn.BatchNorm1d``) and, in training mode, normalises each
+    consecutive block of ``n`` samples with that block's own batch statistics (over the
+    samples and, for 3D input, the ``L`` positions), exactly as ``g`` separate BatchNorm
+    calls on the blocks would, in one pass: this is how the critic's 10 mini-batches of 256
+    are evaluated at once (READING item 15: "keep it lean"). The running statistics are
+    updated once per call with the mean over groups of the blocks' statistics (unbiased
+    variance) and the usual momentum. In eval mode the running statistics are used.
+    Parameters and buffers are those of ``nn.BatchNorm1d`` (same state-dict names).
+    """
+
+    def forward(self, x: torch.Tensor, groups: int = 1) -> torch.Tensor:  # noqa: D102
+        c = x.shape[-1]
+        if not self.training:
+            scale = self.weight * torch.rsqrt(self.running_var + self.eps)
+            return x * scale + (self.bias - self.running_mean * scale)
+        xg = x.reshape(groups, -1, c)
+        # statistics by batched matrix-vector products: several times faster on the CPU
+        # than a reduction over the middle axis of a narrow (few-channel) tensor
+        ones = torch.full((groups, 1, xg.shape[1]), 1.0 / xg.shape[1], dtype=x.dtype,
+                          device=x.device)
+        mean = torch.bmm(ones, xg)                        # (g, 1, C)
+        dev = xg - mean
+        var = torch.bmm(ones, dev * dev)                  # biased, as BatchNorm normalises
+        scale = self.weight * torch.rsqrt(var + self.eps)  # (g, 1, C)
+        y = dev * scale + self.bias
+        with torch.no_grad():
+            count = xg.shape[1]
+            m = mean.reshape(groups, c).mean(0)
+            v = var.reshape(groups, c).mean(0) * (count / max(count - 1, 1))
+            self.running_mean.mul_(1.0 - self.momentum).add_(self.momentum * m)
+            self.running_var.mul_(1.0 - self.momentum).add_(self.momentum * v)
+            self.num_batches_tracked.add_(1)
+        return y.reshape(x.shape)
+
+
+class Generator(nn.Module):
+    """Coefficient generator ``f: R^49 -> R^49`` (``def.neu.net``).
+
+    Input: ``(b, 49)`` standard normal noise ``X``; output: ``(b, 49)`` coefficients
+    ``a_lm = f_lm(X)`` (``zet.lin.com``), in LR pixel units during the fit.
+    """
+
+    def __init__(self, sizes=GENERATOR_SIZES):
+        super().__init__()
+        sizes = tuple(int(s) for s in sizes)
+        layers: list[nn.Module] = []
+        for i in range(len(sizes) - 2):
+            layers += [nn.Linear(sizes[i], sizes[i + 1]), GroupedBatchNorm1d(sizes[i + 1]),
+                       nn.ReLU()]
+        layers.append(nn.Linear(sizes[-2], sizes[-1]))
+        self.net = nn.Sequential(*layers)
+        self.sizes = sizes
+
+    def forward(self, noise: torch.Tensor, groups: int = 1) -> torch.Tensor:
+        """``(b, 49)`` noise to ``(b, 49)`` coefficients; ``groups``: see GroupedBatchNorm1d."""
+        h = noise
+        for layer in self.net:
+            h = layer(h, groups) if isinstance(layer, GroupedBatchNorm1d) else layer(h)
+        return h
+
+
+def _periodic_conv(h: torch.Tensor, conv: nn.Conv1d) -> torch.Tensor:
+    """Kernel-3 convolution with periodic padding on channels-last ``(n, L, C_in)`` input.
+
+    ``out[n, t, o] = b[o] + sum_{i, k} W[o, i, k] h[n, (t + k - 1) mod L, i]``, i.e.
+    ``nn.Conv1d(..., padding=1, padding_mode='circular')`` with ``conv``'s weights, computed
+    as one matrix product (much faster than mkldnn for 1-16 channels).
+    """
+    hp = torch.cat([h[:, -1:], h, h[:, :1]], dim=1)
+    length = h.shape[1]
+    x = torch.cat([hp[:, 0:length], hp[:, 1:length + 1], hp[:, 2:length + 2]], dim=2)
+    w = conv.weight.permute(2, 1, 0).reshape(-1, conv.out_channels)  # rows ordered (k, i)
+    return torch.matmul(x, w) + conv.bias
+
+
+class _ConvBlock(nn.Module):
+    """``CB_i = ReLU_{i+2} o BN_{i+1} o Conv_i`` (``def.dis.net``), periodic padding."""
+
+    def __init__(self, c_in: int, c_out: int):
+        super().__init__()
+        self.conv = nn.Conv1d(c_in, c_out, kernel_size=3)
+        self.bn = GroupedBatchNorm1d(c_out)
+
+    def forward(self, h: torch.Tensor, groups: int = 1) -> torch.Tensor:
+        return torch.relu(self.bn(_periodic_conv(h, self.conv), groups))
+
+
+def _max_pool2(h: torch.Tensor) -> torch.Tensor:
+    """Max-pool of kernel 2 and stride 2 along the angles of ``(n, L, C)``."""
+    return torch.maximum(h[:, 0::2], h[:, 1::2])
+
+
+class Discriminator(nn.Module):
+    """Periodic 1D CNN critic ``D: R^kappa -> R`` (``def.dis.net``).
+
+    Parameters
+    ----------
+    channels : sequence of 7 int
+        Input channels (1) and the output channels of Conv1, Conv4, Conv8, Conv11, Conv15,
+        Conv18 (the last must be 1).
+
+    Input ``(n, kappa)`` radius functions (LR px), output ``(n,)`` scores.
+    """
+
+    def __init__(self, channels=DEFAULT_DISCRIMINATOR_CHANNELS):
+        super().__init__()
+        c = tuple(int(v) for v in channels)
+        if len(c) != 7 or c[0] != 1 or c[-1] != 1:
+            raise ValueError("channels must be 7 integers starting and ending with 1")
+        self.channels = c
+        self.cb1 = _ConvBlock(c[0], c[1])
+        self.cb4 = _ConvBlock(c[1], c[2])
+        self.cb8 = _ConvBlock(c[2], c[3])
+        self.cb11 = _ConvBlock(c[3], c[4])
+        self.cb15 = _ConvBlock(c[4], c[5])
+        self.conv18 = nn.Conv1d(c[5], c[6], kernel_size=3)
+
+    def forward(self, radii: torch.Tensor, groups: int = 1) -> torch.Tensor:
+        """``(n, kappa)`` radius functions to ``(n,)`` scores.
+
+        ``groups``: BatchNorm statistics per consecutive block of ``n / groups`` inputs in
+        training mode (:class:`GroupedBatchNorm1d`).
+        """
+        if radii.shape[-1] % 4:
+            raise ValueError("kappa must be divisible by 4 (two max-pools of stride 2)")
+        h = radii.unsqueeze(-1)                                   # (n, kappa, 1)
+        h = _max_pool2(self.cb4(self.cb1(h, groups), groups))     # MaxPool7
+        h = _max_pool2(self.cb11(self.cb8(h, groups), groups))    # MaxPool14
+        h = _periodic_conv(self.cb15(h, groups), self.conv18)     # Conv18
+        return h.mean(dim=(1, 2))                                 # MEAN19
