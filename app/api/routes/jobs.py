@@ -1,0 +1,156 @@
+"""Jobs: state and progress, cancellation, retry, and progress as server-sent events."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import time
+from typing import Annotated
+
+from fastapi import APIRouter, Header, Query, Request
+from fastapi.concurrency import run_in_threadpool
+from fastapi.responses import JSONResponse, StreamingResponse
+from pydantic import BaseModel, ConfigDict, Field
+
+from app.api.deps import ServicesDep
+from app.problems import Problem
+from app.queue import TERMINAL_STATES, JobNotFound, JobState, JobStateConflict
+from app.schemas.common import JobPublic, Page, job_public_dict
+
+router = APIRouter(prefix="/jobs", tags=["jobs"])
+
+SSE_POLL_SECONDS = 0.25
+SSE_KEEPALIVE_SECONDS = 15.0
+NOOP_JOB = "noop"
+
+
+def _get_or_404(services, job_id: str):
+    row = services.queue.get(job_id)
+    if row is None:
+        raise Problem(404, "not_found", f"no job with id {job_id!r}")
+    return row
+
+
+@router.get("", response_model=Page[JobPublic])
+def list_jobs(
+    services: ServicesDep,
+    state: JobState | None = None,
+    kind: str | None = None,
+    limit: Annotated[int, Query(ge=1, le=1000)] = 100,
+    offset: Annotated[int, Query(ge=0)] = 0,
+):
+    rows, count = services.queue.list(state=None if state is None else state.value, kind=kind, limit=limit, offset=offset)
+    return {"data": [job_public_dict(r) for r in rows], "count": count}
+
+
+@router.get("/{job_id}", response_model=JobPublic)
+async def get_job(services: ServicesDep, job_id: str):
+    # The hot polling route: one primary-key read (well under a millisecond on SQLite in
+    # WAL mode, never blocked by writers) done inline, and the dict sent as is.
+    row = services.queue.get_fast(job_id)
+    if row is None:
+        raise Problem(404, "not_found", f"no job with id {job_id!r}")
+    return JSONResponse(job_public_dict(row))
+
+
+def _transition(services, job_id: str, change, conflict_code: str) -> dict:
+    """Apply a queue state change (``change(job_id)``) and return the job as it is after it;
+    an unknown job is a 404, a state the change does not apply to a 409 ``conflict_code``."""
+    try:
+        change(job_id)
+    except JobNotFound as exc:
+        raise Problem(404, "not_found", str(exc)) from None
+    except JobStateConflict as exc:
+        raise Problem(409, conflict_code, str(exc)) from None
+    return job_public_dict(_get_or_404(services, job_id))
+
+
+@router.post("/{job_id}/cancel", response_model=JobPublic, summary="Cancel (queued: at once; running: within a heartbeat)")
+def cancel_job(services: ServicesDep, job_id: str):
+    return _transition(services, job_id, services.queue.cancel, "job_finished")
+
+
+@router.post("/{job_id}/retry", response_model=JobPublic, summary="Queue a failed or cancelled job again")
+def retry_job(services: ServicesDep, job_id: str):
+    return _transition(services, job_id, services.queue.retry, "job_not_retryable")
+
+
+def _sse(event: str, data: dict, event_id: int | None = None) -> str:
+    head = f"id: {event_id}\n" if event_id is not None else ""
+    return f"{head}event: {event}\ndata: {json.dumps(data, separators=(',', ':'))}\n\n"
+
+
+@router.get(
+    "/{job_id}/events",
+    summary="Progress as server-sent events",
+    description=(
+        "A `text/event-stream`: `progress` events (id = sequence number; data: seq, fraction, message) "
+        "after `Last-Event-ID` (header) or `after` (query), then one `state` event with the job once it "
+        "has ended, then the stream closes."
+    ),
+    response_class=StreamingResponse,
+)
+async def job_events(
+    request: Request,
+    services: ServicesDep,
+    job_id: str,
+    last_event_id: Annotated[str | None, Header(alias="Last-Event-ID")] = None,
+    after: Annotated[int | None, Query(ge=0)] = None,
+):
+    await run_in_threadpool(_get_or_404, services, job_id)
+    start = after or 0
+    if last_event_id is not None:
+        try:
+            start = max(start, int(last_event_id))
+        except ValueError:
+            raise Problem(422, "bad_last_event_id", "Last-Event-ID must be the integer id of a progress event") from None
+    queue = services.queue
+
+    async def stream():
+        seq = start
+        last_sent = time.monotonic()
+        yield "retry: 1000\n\n"
+        while True:
+            # State first, events second: every event committed before the terminal
+            # state is read below, so none is lost when the stream ends.
+            job = await run_in_threadpool(queue.get, job_id)
+            rows = await run_in_threadpool(queue.events, job_id, seq)
+            for r in rows:
+                seq = r.seq
+                yield _sse("progress", {"seq": r.seq, "fraction": r.fraction, "message": r.message}, r.seq)
+                last_sent = time.monotonic()
+            if job is None or job.state in TERMINAL_STATES:
+                if job is not None:
+                    yield _sse("state", job_public_dict(job))
+                return
+            if await request.is_disconnected():
+                return
+            if time.monotonic() - last_sent > SSE_KEEPALIVE_SECONDS:
+                yield ": keepalive\n\n"
+                last_sent = time.monotonic()
+            if not rows:
+                await asyncio.sleep(SSE_POLL_SECONDS)
+
+    return StreamingResponse(stream(), media_type="text/event-stream",
+                             headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"})
+
+
+class NoopJobsCreate(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    count: int = Field(1, ge=1, le=10_000)
+    sleep_s: float = Field(0.0, ge=0, le=600)
+    progress_steps: int = Field(0, ge=0, le=10_000)
+    fail_attempts: int = Field(0, ge=0, le=100, description="Raise on the first n attempts (tests retries).")
+    max_attempts: int | None = Field(None, ge=1, le=100)
+
+
+@router.post("/noop", status_code=202, include_in_schema=False)
+def create_noop_jobs(services: ServicesDep, body: NoopJobsCreate):
+    """Built-in test job kind; exists only with ``STEREOTWIN_ENABLE_TEST_JOBS=true``."""
+    if not services.settings.enable_test_jobs:
+        raise Problem(404, "not_found", "nothing at /api/v1/jobs/noop; see /docs for the routes")
+    params = {"sleep_s": body.sleep_s, "progress_steps": body.progress_steps, "fail_attempts": body.fail_attempts}
+    with services.db.write() as conn:
+        ids = [services.queue.enqueue(conn, NOOP_JOB, params, max_attempts=body.max_attempts) for _ in range(body.count)]
+    return {"data": ids, "count": len(ids)}

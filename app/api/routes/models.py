@@ -1,0 +1,110 @@
+"""Hull + packing models fitted on segmentations, and the twin sets drawn from them."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import APIRouter, Query, Response
+
+from app import crud
+from app.api.deps import ServicesDep, SessionDep
+from app.problems import Problem
+from app.schema import model_inputs, models, twinsets
+from app.schemas.common import Page
+from app.schemas.models import ModelCreate, ModelPublic
+from app.schemas.twinsets import TwinSetCreate, TwinSetPublic
+from app.storage import new_id
+
+router = APIRouter(prefix="/models", tags=["models"])
+
+FIT_JOB = "fit"
+TWINSET_JOB = "twinset"
+
+
+def _check_inputs(conn, ids: list[str], kind: str) -> dict[str, list[int]]:
+    """The accepted particle ids of each segmentation, after checking they can be used."""
+    if len(set(ids)) != len(ids):
+        raise Problem(422, "duplicate_input", f"{kind} segmentation ids are listed more than once")
+    out: dict[str, list[int]] = {}
+    for seg_id in ids:
+        row = crud.get_segmentation(conn, seg_id)
+        if row is None:
+            raise Problem(422, "unknown_segmentation", f"no segmentation with id {seg_id!r}")
+        if row.kind != kind:
+            raise Problem(422, "wrong_segmentation_kind",
+                          f"segmentation {seg_id} is of a {row.kind} image; it cannot be a {kind} input")
+        crud.require_succeeded(conn, row, "segmentation_not_done", f"segmentation {seg_id}", "wait until it has succeeded")
+        out[seg_id] = crud.accepted_ids(conn, seg_id)
+    return out
+
+
+@router.post("", status_code=202, response_model=ModelPublic, summary="Fit a hull and packing model (a job)")
+def create_model(services: ServicesDep, body: ModelCreate, response: Response):
+    model_id = new_id("mdl")
+    with services.db.write() as conn:
+        lowres = _check_inputs(conn, body.lowres_segmentation_ids, "lowres")
+        highres = _check_inputs(conn, body.highres_segmentation_ids, "highres")
+        n_particles = sum(len(v) for v in lowres.values())
+        if n_particles < 2:
+            raise Problem(422, "too_few_particles",
+                          f"the low-resolution segmentations have {n_particles} accepted particles; "
+                          "a fit needs at least 2 (include more with PATCH /api/v1/segmentations/{id})")
+        empty_hr = [k for k, v in highres.items() if not v]
+        if empty_hr:
+            raise Problem(422, "no_highres_particle", f"high-resolution segmentations {empty_hr} have no accepted particle")
+        params = body.parameters.model_dump()
+        job_id = services.queue.enqueue(
+            conn, FIT_JOB,
+            {"model_id": model_id, "lowres_particles": lowres, "highres_particles": highres},
+            resource_type="model", resource_id=model_id,
+        )
+        conn.execute(models.insert().values(id=model_id, parameters=params, job_id=job_id, created_at=crud.now()))
+        for role, ids in (("lowres", body.lowres_segmentation_ids), ("highres", body.highres_segmentation_ids)):
+            for pos, seg_id in enumerate(ids):
+                conn.execute(model_inputs.insert().values(model_id=model_id, segmentation_id=seg_id, role=role, position=pos))
+        out = crud.model_public(conn, crud.get_model(conn, model_id))
+    response.headers["Location"] = f"/api/v1/models/{model_id}"
+    return out
+
+
+@router.get("", response_model=Page[ModelPublic])
+def list_models(conn: SessionDep, limit: Annotated[int, Query(ge=1, le=1000)] = 100,
+                offset: Annotated[int, Query(ge=0)] = 0):
+    rows, count = crud.list_rows(conn, models, limit=limit, offset=offset)
+    return {"data": [crud.model_public(conn, r) for r in rows], "count": count}
+
+
+@router.get("/{model_id}", response_model=ModelPublic)
+def get_model(conn: SessionDep, model_id: str):
+    return crud.model_public(conn, crud.require_model(conn, model_id))
+
+
+@router.post("/{model_id}/twinsets", status_code=202, response_model=TwinSetPublic,
+             summary="Draw digital twins from a fitted model (a job)")
+def create_twinset(services: ServicesDep, model_id: str, body: TwinSetCreate, response: Response):
+    ts_id = new_id("tws")
+    with services.db.write() as conn:
+        model = crud.require_model(conn, model_id)
+        crud.require_succeeded(conn, model, "model_not_ready", f"model {model_id}", "twins can be drawn once its fit succeeded")
+        scenario = body.scenario.model_dump() if body.scenario is not None else None
+        r_sphere_nm = (body.scenario.r_sphere_nm if body.scenario and body.scenario.r_sphere_nm else model.r_sphere_nm)
+        if r_sphere_nm is not None and r_sphere_nm < 2 * body.voxel_size_nm:
+            raise Problem(422, "voxels_too_coarse",
+                          f"spheres of r_sphere_nm = {r_sphere_nm:.3g} nm span less than two voxels of "
+                          f"{body.voxel_size_nm} nm; use voxel_size_nm <= {r_sphere_nm / 2:.3g}")
+        job_id = services.queue.enqueue(conn, TWINSET_JOB, {"twinset_id": ts_id}, resource_type="twinset", resource_id=ts_id)
+        conn.execute(twinsets.insert().values(
+            id=ts_id, model_id=model_id, count=body.count, seed=body.seed, voxel_size_nm=body.voxel_size_nm,
+            scenario=scenario, job_id=job_id, created_at=crud.now(),
+        ))
+        out = crud.twinset_public(conn, crud.get_twinset(conn, ts_id))
+    response.headers["Location"] = f"/api/v1/twinsets/{ts_id}"
+    return out
+
+
+@router.get("/{model_id}/twinsets", response_model=Page[TwinSetPublic])
+def list_model_twinsets(conn: SessionDep, model_id: str, limit: Annotated[int, Query(ge=1, le=1000)] = 100,
+                        offset: Annotated[int, Query(ge=0)] = 0):
+    crud.require_model(conn, model_id)
+    rows, count = crud.list_rows(conn, twinsets, limit=limit, offset=offset, where=twinsets.c.model_id == model_id)
+    return {"data": [crud.twinset_public(conn, r) for r in rows], "count": count}

@@ -1,0 +1,90 @@
+"""Segmentations of uploaded images, their particles and the user's overrides."""
+
+from __future__ import annotations
+
+import inspect
+from typing import Annotated
+
+from fastapi import APIRouter, Query, Response
+
+from app import crud
+from app.api.deps import ServicesDep, SessionDep
+from app.api.files import artefact_response
+from app.problems import Problem
+from app.schema import segmentations
+from app.schemas.common import Page
+from app.schemas.segmentations import SegmentationCreate, SegmentationOverride, SegmentationPublic
+from app.storage import new_id
+
+router = APIRouter(prefix="/segmentations", tags=["segmentations"])
+
+SEGMENTATION_JOB = "segmentation"
+
+
+def allowed_parameters(kind: str) -> set[str]:
+    """Keyword parameters the segmenter of ``kind`` accepts (from its signature)."""
+    from stereotwin import segmentation
+
+    fn = segmentation.segment_lowres if kind == "lowres" else segmentation.segment_highres
+    names = set()
+    for i, (name, p) in enumerate(inspect.signature(fn).parameters.items()):
+        if i < 2 or p.kind in (p.VAR_POSITIONAL, p.VAR_KEYWORD):
+            continue  # image and pixel size come from the stored image
+        names.add(name)
+    return names
+
+
+@router.post("", status_code=202, response_model=SegmentationPublic, summary="Segment an image (runs as a job)")
+def create_segmentation(services: ServicesDep, body: SegmentationCreate, response: Response):
+    with services.db.read() as conn:
+        image = crud.require_image(conn, body.image_id)
+    allowed = allowed_parameters(image.kind)
+    unknown = sorted(set(body.parameters) - allowed)
+    if unknown:
+        raise Problem(422, "unknown_parameter",
+                      f"parameters {unknown} are not accepted for a {image.kind} segmentation; "
+                      f"allowed: {sorted(allowed) or 'none'}")
+    seg_id = new_id("seg")
+    with services.db.write() as conn:
+        job_id = services.queue.enqueue(conn, SEGMENTATION_JOB, {"segmentation_id": seg_id},
+                                        resource_type="segmentation", resource_id=seg_id)
+        conn.execute(segmentations.insert().values(
+            id=seg_id, image_id=image.id, kind=image.kind, parameters=body.parameters, job_id=job_id,
+            created_at=crud.now(),
+        ))
+        out = crud.segmentation_public(conn, crud.get_segmentation(conn, seg_id))
+    response.headers["Location"] = f"/api/v1/segmentations/{seg_id}"
+    return out
+
+
+@router.get("", response_model=Page[SegmentationPublic])
+def list_segmentations(
+    conn: SessionDep,
+    image_id: str | None = None,
+    limit: Annotated[int, Query(ge=1, le=1000)] = 100,
+    offset: Annotated[int, Query(ge=0)] = 0,
+):
+    where = None if image_id is None else segmentations.c.image_id == image_id
+    rows, count = crud.list_rows(conn, segmentations, limit=limit, offset=offset, where=where)
+    return {"data": [crud.segmentation_public(conn, r, with_particles=False) for r in rows], "count": count}
+
+
+@router.get("/{segmentation_id}", response_model=SegmentationPublic)
+def get_segmentation(conn: SessionDep, segmentation_id: str):
+    return crud.segmentation_public(conn, crud.require_segmentation(conn, segmentation_id))
+
+
+@router.patch("/{segmentation_id}", response_model=SegmentationPublic,
+              summary="Include or exclude particles (overrides the segmenter's decision)")
+def override_segmentation(services: ServicesDep, segmentation_id: str, body: SegmentationOverride):
+    with services.db.write() as conn:
+        crud.override_particles(conn, segmentation_id, body.include, body.exclude)
+        return crud.segmentation_public(conn, crud.get_segmentation(conn, segmentation_id))
+
+
+@router.get("/{segmentation_id}/overlay.png", response_class=Response, summary="Labels drawn over the image")
+def get_overlay(services: ServicesDep, conn: SessionDep, segmentation_id: str):
+    crud.require_succeeded(conn, crud.require_segmentation(conn, segmentation_id), "segmentation_not_done",
+                           f"segmentation {segmentation_id}", "no overlay yet")
+    return artefact_response(services, conn, owner_type="segmentation", owner_id=segmentation_id,
+                             name="overlay.png", media_type="image/png")

@@ -1,0 +1,96 @@
+"""``python -m worker`` / ``stereotwin-worker``: run one worker process.
+
+Settings come from the environment (``STEREOTWIN_*``, see :mod:`app.core.config`).
+SIGTERM or SIGINT stops it gracefully: the running job finishes its current step and
+is released to the queue (or completes); a second signal exits at once, and the
+job's lease then expires and another worker takes it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import signal
+import sys
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="stereotwin-worker", description=__doc__.splitlines()[0])
+    parser.add_argument("--parallelism", type=int, default=None, help="jobs at once (default: STEREOTWIN_WORKER_PARALLELISM)")
+    parser.add_argument("--worker-id", default=None, help="name in the jobs table (default: host:pid)")
+    parser.add_argument("--check", action="store_true",
+                        help="health check: exit 0 if the database is reachable with a current schema and "
+                             "the data directory is writable, else 1 (for container health checks)")
+    parser.add_argument("--remove-orphans", type=float, metavar="HOURS", default=None,
+                        help="delete artefact files without a database row (left by killed workers) "
+                             "older than HOURS, then exit")
+    args = parser.parse_args(argv)
+
+    from app.core.config import Settings
+    from worker.runner import Worker
+
+    if args.check:
+        return check(Settings())
+    if args.remove_orphans is not None:
+        return remove_orphans(Settings(), args.remove_orphans)
+
+    overrides = {} if args.parallelism is None else {"worker_parallelism": args.parallelism}
+    settings = Settings(**overrides)
+    logging.basicConfig(level=settings.log_level.upper(),
+                        format="%(asctime)s %(levelname)s %(name)s[%(process)d]: %(message)s")
+    worker = Worker(settings, worker_id=args.worker_id)
+
+    def on_signal(signum, _frame):
+        if worker.shutdown.is_set():
+            logging.getLogger("stereotwin.worker").warning("second signal: exiting now")
+            os._exit(1)
+        worker.stop()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    worker.run()
+    return 0
+
+
+def remove_orphans(settings, hours: float) -> int:
+    from app.services import Services
+
+    services = Services.open(settings)
+    try:
+        with services.db.read() as conn:
+            removed = services.store.remove_orphans(conn, older_than_s=hours * 3600)
+    finally:
+        services.close()
+    for p in removed:
+        print(f"removed {p}")
+    print(f"{len(removed)} orphan file(s) removed")
+    return 0
+
+
+def check(settings) -> int:
+    import tempfile
+
+    from app.core.db import Database
+    from app.schema import SCHEMA_VERSION, current_version
+
+    try:
+        db = Database(settings.resolved_database_url)
+        with db.read() as conn:
+            version = current_version(conn)
+        db.dispose()
+        fd, path = tempfile.mkstemp(dir=settings.tmp_dir, prefix=".check-")
+        os.close(fd)
+        os.unlink(path)
+    except Exception as exc:
+        print(f"not ready: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return 1
+    if version != SCHEMA_VERSION:
+        print(f"not ready: schema version {version}, expected {SCHEMA_VERSION}", file=sys.stderr)
+        return 1
+    print("ok")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,70 @@
+"""Helpers shared by the handlers: loading inputs, provenance, result rows."""
+
+from __future__ import annotations
+
+import io
+import time
+
+import numpy as np
+from sqlalchemy import Connection
+
+import stereotwin
+from app import crud
+from app.storage import StoredFile, lookup, record
+
+
+def load_artefact_path(ctx, conn: Connection, owner_type: str, owner_id: str, name: str):
+    art = lookup(conn, owner_type=owner_type, owner_id=owner_id, name=name)
+    if art is None:
+        raise RuntimeError(f"{owner_type} {owner_id} has no artefact {name!r}")
+    return ctx.services.store.path(art.relpath), art
+
+
+def npz_bytes(**arrays) -> bytes:
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **arrays)
+    return buf.getvalue()
+
+
+def provenance(ctx, *, inputs: list[dict], parameters: dict, seeds: dict | None = None, **extra) -> dict:
+    """Inputs (with SHA-256), parameters, seeds and code version of a result."""
+    return {
+        "inputs": inputs,
+        "parameters": parameters,
+        "seeds": seeds or {},
+        "code_version": stereotwin.__version__,
+        "job": {"id": ctx.job_id, "attempt": ctx.lease.attempts, "worker_id": ctx.worker_id},
+        "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        **extra,
+    }
+
+
+def record_all(conn: Connection, owner_type: str, owner_id: str, files: list[tuple[str, StoredFile, str]]) -> None:
+    for name, stored, media_type in files:
+        record(conn, stored, owner_type=owner_type, owner_id=owner_id, name=name, media_type=media_type)
+
+
+def segmentation_input(conn: Connection, seg_id: str) -> dict:
+    """Provenance entry of a segmentation used as input (its image's SHA-256)."""
+    seg = crud.get_segmentation(conn, seg_id)
+    img = crud.get_image(conn, seg.image_id)
+    return {"segmentation_id": seg_id, "image_id": img.id, "image_sha256": img.sha256,
+            "pixel_size_nm": img.pixel_size_nm, "kind": seg.kind}
+
+
+def jsonable(v):
+    if isinstance(v, dict):
+        return {str(k): jsonable(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [jsonable(x) for x in v]
+    if isinstance(v, np.ndarray):
+        return jsonable(v.tolist())
+    if isinstance(v, (np.bool_, bool)):
+        return bool(v)
+    if isinstance(v, (np.integer,)):
+        return int(v)
+    if isinstance(v, (float, np.floating)):
+        f = float(v)
+        return f if np.isfinite(f) else None
+    return v
+

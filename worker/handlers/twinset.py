@@ -1,0 +1,79 @@
+"""``twinset`` jobs: draw digital twins from a fitted model (:func:`stereotwin.twins.draw_twins`).
+
+A scenario (``n_scale``, ``r_sphere_nm``, ``delta_nm``) replaces the calibrated packing
+parameters it names (:class:`stereotwin.twins.Scenario`); the rest stay as calibrated.
+The twins are built in a process pool of up to ``os.cpu_count()`` processes (spawned,
+they never import torch). The comparison histograms use the
+model's low-resolution particles (the same radius functions the fit saw).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from sqlalchemy import delete, update
+
+from app import crud
+from app.schema import twins, twinsets
+from worker.handlers.common import jsonable, load_artefact_path, provenance, record_all, segmentation_input
+from worker.handlers.fit import StagedProgress, load_measured
+from worker.runner import JobContext, JobOutcome
+
+
+def run(ctx: JobContext) -> JobOutcome:
+    from stereotwin.hull import HullModel
+    from stereotwin.twins import PackingParameters, draw_twins
+
+    ts_id = ctx.params["twinset_id"]
+    with ctx.services.db.read() as conn:
+        ts = crud.get_twinset(conn, ts_id)
+        model = crud.get_model(conn, ts.model_id)
+        model_path, model_art = load_artefact_path(ctx, conn, "model", model.id, "hull_model.pt")
+        fit_job = crud.job_row(conn, model.job_id)
+        lowres = {k: list(v) for k, v in fit_job.params["lowres_particles"].items()}
+        measured = load_measured(ctx, conn, lowres)
+        inputs = [{"model_id": model.id, "hull_model_sha256": model_art.sha256}]
+        inputs += [segmentation_input(conn, s) | {"particle_ids": lowres[s], "role": "lowres"} for s in lowres]
+    hull = HullModel.load(model_path)
+    parameters = PackingParameters.from_dict(model.packing)
+    out_dir = ctx.scratch_dir / "twins"
+    ctx.progress(0.0, f"drawing {ts.count} twins", force=True)
+    progress = StagedProgress(ctx, 0.0, 0.95, {}, "drawing twins")
+
+    def on_twin(info: dict) -> None:
+        progress({"fraction": info["done"] / info["total"], "message": f"twin {info['done']}/{info['total']}"})
+
+    workers = max(1, min(int(ts.count), os.cpu_count() or 1))
+    result = draw_twins(hull, parameters, count=int(ts.count), seed=int(ts.seed),
+                        voxel_size_nm=float(ts.voxel_size_nm), measured=measured, scenario=ts.scenario,
+                        progress=on_twin, out_dir=out_dir, max_workers=workers, model_name=model.id)
+    ctx.progress(0.96, "storing meshes and figures", force=True)
+    records = [jsonable(r) for r in result.records]
+    files = []
+    for rec in records:
+        glb = rec.pop("glb", None)
+        if not glb:
+            raise RuntimeError(f"draw_twins wrote no GLB file for twin {rec['index']}")
+        files.append((f"twin-{int(rec['index'])}.glb", ctx.store_file(out_dir / glb, ".glb"), "model/gltf-binary"))
+    for name, path in result.figures.items():
+        files.append((f"figure-{name}.png", ctx.store_file(Path(path), ".png"), "image/png"))
+    histograms = jsonable(result.histograms)
+    summary = {"count": len(records), "packing": jsonable(result.parameters), "scenario": result.scenario,
+               "projection_pixel_size_nm": result.projection_pixel_size_nm, "figures": sorted(result.figures)}
+    prov = provenance(ctx, inputs=inputs,
+                      parameters={"count": ts.count, "voxel_size_nm": ts.voxel_size_nm, "scenario": ts.scenario,
+                                  "packing": jsonable(result.parameters)},
+                      seeds={"twinset": int(ts.seed), "per_twin": [int(r["seed"]) for r in records]},
+                      outputs={name: s.sha256 for name, s, _ in files})
+
+    def write(conn):
+        conn.execute(delete(twins).where(twins.c.twinset_id == ts_id))
+        conn.execute(twins.insert(), [{"twinset_id": ts_id, "idx": int(r["index"]), "seed": int(r["seed"]), "record": r}
+                                      for r in records])
+        conn.execute(update(twinsets).where(twinsets.c.id == ts_id).values(
+            histograms=histograms, summary=summary, provenance=prov, completed_at=crud.now(),
+        ))
+        record_all(conn, "twinset", ts_id, files)
+
+    return JobOutcome(result={"twinset_id": ts_id, "count": len(records)}, write=write)

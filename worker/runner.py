@@ -1,0 +1,266 @@
+"""The job runner: claim, heartbeat, run a handler, write its result under the lease.
+
+One :class:`Worker` process runs ``settings.worker_parallelism`` slots (threads); each
+slot claims a job, starts a heartbeat thread for it and calls the job kind's handler
+with a :class:`JobContext`. The handler computes, stores its files through
+``ctx.store_*`` and returns a :class:`JobOutcome` whose ``write(conn)`` inserts the
+result rows; the slot commits that together with the job's ``succeeded`` state in one
+transaction guarded by the lease token (:meth:`app.queue.Queue.complete`). If the
+lease was lost meanwhile nothing is written and the stored files are deleted; a
+killed worker leaves at most orphan files without rows (see :mod:`app.storage`).
+
+Stopping: :meth:`Worker.stop` (SIGTERM / SIGINT) makes ``ctx.should_stop()`` true; a
+handler checks it between steps (the fit passes it to ``fit_hull_model``, which
+checkpoints) and raises :class:`JobInterrupted`; the slot then releases the job to
+the queue (or acknowledges a cancellation), so nothing stays ``running``.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import shutil
+import socket
+import threading
+import time
+import traceback
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from sqlalchemy import Connection
+
+from app.core.config import Settings
+from app.queue import Lease
+from app.services import Services
+from app.storage import StoredFile
+
+log = logging.getLogger("stereotwin.worker")
+
+PROGRESS_MIN_INTERVAL_S = 0.1
+
+
+class JobInterrupted(Exception):
+    """Raised by a handler (via ``ctx.check()``) when it must stop early."""
+
+
+@dataclass
+class JobOutcome:
+    """What a handler returns: a JSON-able summary and the result rows' writer."""
+
+    result: dict = field(default_factory=dict)
+    write: Callable[[Connection], None] | None = None
+
+
+class JobContext:
+    """Everything a handler may use about the job it runs."""
+
+    def __init__(self, services: Services, lease: Lease, worker: "Worker") -> None:
+        self.services = services
+        self.settings: Settings = services.settings
+        self.lease = lease
+        self.params = lease.params
+        self.job_id = lease.job_id
+        self.worker_id = worker.worker_id
+        self._shutdown = worker.shutdown
+        self.cancel_requested = threading.Event()
+        self.lease_lost = threading.Event()
+        self.stored: list[StoredFile] = []
+        self._last_progress = 0.0
+        self.completing = False
+        self.scratch_dir = services.settings.tmp_dir / f"job-{lease.job_id}-{lease.attempts}"
+        self.scratch_dir.mkdir(parents=True, exist_ok=True)
+
+    # ---- stopping
+    def should_stop(self) -> bool:
+        return self._shutdown.is_set() or self.cancel_requested.is_set() or self.lease_lost.is_set()
+
+    def check(self) -> None:
+        """Raise :class:`JobInterrupted` if the job must stop."""
+        if self.should_stop():
+            raise JobInterrupted()
+
+    def sleep(self, seconds: float) -> None:
+        """Wait, but raise :class:`JobInterrupted` as soon as the job must stop."""
+        end = time.monotonic() + seconds
+        while (left := end - time.monotonic()) > 0:
+            self._shutdown.wait(min(left, 0.05))
+            self.check()
+        self.check()
+
+    # ---- progress
+    def progress(self, fraction: float, message: str | None = None, *, force: bool = False) -> None:
+        """Report progress; rate-limited to one write per 0.1 s unless ``force``."""
+        now = time.monotonic()
+        if not force and now - self._last_progress < PROGRESS_MIN_INTERVAL_S:
+            return
+        self._last_progress = now
+        if not self.services.queue.progress(self.lease, fraction, message):
+            self.lease_lost.set()
+
+    # ---- files
+    @property
+    def checkpoint_path(self) -> Path:
+        """Where a long job keeps its checkpoint, stable across attempts (keyed by job id)."""
+        d = self.settings.checkpoint_dir / self.job_id
+        d.mkdir(parents=True, exist_ok=True)
+        return d / "checkpoint.pt"
+
+    def store_bytes(self, data: bytes, suffix: str) -> StoredFile:
+        stored = self.services.store.put_bytes(data, suffix=suffix)
+        self.stored.append(stored)
+        return stored
+
+    def store_file(self, path: Path, suffix: str) -> StoredFile:
+        stored = self.services.store.put_file(path, suffix=suffix, move=True)
+        self.stored.append(stored)
+        return stored
+
+    def discard_files(self) -> None:
+        for s in self.stored:
+            self.services.store.delete(s.relpath)
+        self.stored.clear()
+
+    def cleanup(self) -> None:
+        shutil.rmtree(self.scratch_dir, ignore_errors=True)
+
+
+Handler = Callable[[JobContext], JobOutcome]
+
+
+class Worker:
+    """Claims and runs jobs until :meth:`stop`.
+
+    Parameters
+    ----------
+    settings : Settings
+    handlers : dict, optional
+        Job kind -> handler (default: :data:`worker.handlers.HANDLERS`).
+    """
+
+    def __init__(self, settings: Settings, *, handlers: dict[str, Handler] | None = None,
+                 worker_id: str | None = None) -> None:
+        from worker.handlers import default_handlers
+
+        self.settings = settings
+        self.handlers = handlers if handlers is not None else default_handlers(settings)
+        self.worker_id = worker_id or f"{socket.gethostname()}:{os.getpid()}"
+        self.shutdown = threading.Event()
+        self.services = Services.open(settings)
+        self._threads: list[threading.Thread] = []
+
+    def stop(self) -> None:
+        if not self.shutdown.is_set():
+            log.info("worker %s stopping: running jobs finish their step or go back to the queue", self.worker_id)
+        self.shutdown.set()
+
+    def run(self) -> None:
+        """Run the slots until :meth:`stop`; returns when every slot has finished."""
+        log.info("worker %s started (%d slot(s), kinds: %s)", self.worker_id, self.settings.worker_parallelism,
+                 ", ".join(sorted(self.handlers)))
+        for i in range(self.settings.worker_parallelism):
+            t = threading.Thread(target=self._slot, name=f"slot-{i}", daemon=True)
+            t.start()
+            self._threads.append(t)
+        try:
+            while any(t.is_alive() for t in self._threads):
+                for t in self._threads:
+                    t.join(timeout=0.2)
+        finally:
+            self.services.close()
+        log.info("worker %s stopped", self.worker_id)
+
+    def _slot(self) -> None:
+        kinds = sorted(self.handlers)
+        while not self.shutdown.is_set():
+            try:
+                lease = self.services.queue.claim(self.worker_id, kinds)
+            except Exception:
+                log.exception("claim failed; retrying")
+                self.shutdown.wait(self.settings.poll_seconds * 4)
+                continue
+            if lease is None:
+                self.shutdown.wait(self.settings.poll_seconds)
+                continue
+            try:
+                self.run_one(lease)
+            except Exception:  # e.g. the database went away while recording the outcome
+                log.exception("job %s: the runner failed; its lease will expire and it will be retried",
+                              lease.job_id)
+                self.shutdown.wait(self.settings.poll_seconds * 4)
+
+    def _heartbeat(self, ctx: JobContext, done: threading.Event) -> None:
+        queue = self.services.queue
+        while not done.wait(self.settings.heartbeat_seconds):
+            try:
+                reply = queue.heartbeat(ctx.lease)
+            except Exception:
+                log.exception("heartbeat of %s failed", ctx.job_id)
+                continue
+            if not reply.ok:
+                if ctx.completing or done.is_set():
+                    return  # the token was cleared by our own completion
+                log.warning("job %s: lease lost; stopping without writing", ctx.job_id)
+                ctx.lease_lost.set()
+                return
+            if reply.cancel_requested and not ctx.cancel_requested.is_set():
+                log.info("job %s: cancellation requested", ctx.job_id)
+                ctx.cancel_requested.set()
+
+    def run_one(self, lease: Lease) -> str:
+        """Run one claimed job to its end; return what happened (for logs and tests)."""
+        from stereotwin.errors import StereoTwinError
+
+        queue = self.services.queue
+        ctx = JobContext(self.services, lease, self)
+        done = threading.Event()
+        hb = threading.Thread(target=self._heartbeat, args=(ctx, done), name=f"hb-{lease.job_id}", daemon=True)
+        hb.start()
+        log.info("job %s (%s) attempt %d started", lease.job_id, lease.kind, lease.attempts)
+        t0 = time.monotonic()
+        try:
+            handler = self.handlers[lease.kind]
+            try:
+                outcome = handler(ctx)
+                # A finished result is committed even while the worker stops; only a
+                # cancellation or a lost lease discards it.
+                if ctx.cancel_requested.is_set() or ctx.lease_lost.is_set():
+                    raise JobInterrupted()
+            except JobInterrupted:
+                ctx.discard_files()
+                if ctx.lease_lost.is_set():
+                    return "lease_lost"
+                if ctx.cancel_requested.is_set():
+                    queue.acknowledge_cancel(lease)
+                    return "cancelled"
+                queue.release(lease)
+                return "released"
+            except StereoTwinError as exc:
+                ctx.discard_files()
+                queue.fail(lease, f"{exc.code}: {exc}", retryable=False)
+                log.info("job %s rejected its input: %s", lease.job_id, exc)
+                return "failed"
+            except Exception as exc:
+                ctx.discard_files()
+                log.error("job %s failed:\n%s", lease.job_id, traceback.format_exc())
+                state = queue.fail(lease, f"{type(exc).__name__}: {exc}", retryable=True)
+                return f"error->{state}"
+            ctx.completing = True
+            try:
+                ok = queue.complete(lease, outcome.result, outcome.write)
+            except Exception as exc:
+                ctx.discard_files()
+                log.error("job %s: writing the result failed:\n%s", lease.job_id, traceback.format_exc())
+                queue.fail(lease, f"writing the result failed: {type(exc).__name__}: {exc}", retryable=True)
+                return "error"
+            if not ok:
+                ctx.discard_files()
+                log.warning("job %s: lease lost before completion; result discarded", lease.job_id)
+                return "lease_lost"
+            log.info("job %s succeeded in %.2f s", lease.job_id, time.monotonic() - t0)
+            shutil.rmtree(self.settings.checkpoint_dir / lease.job_id, ignore_errors=True)
+            return "succeeded"
+        finally:
+            done.set()
+            hb.join(timeout=5)
+            ctx.cleanup()

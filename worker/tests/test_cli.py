@@ -1,0 +1,26 @@
+"""``python -m worker --check``: the container health check."""
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+from app.core.db import Database
+from app.schema import migrate
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def check(data_dir: Path) -> subprocess.CompletedProcess:
+    env = {**os.environ, "STEREOTWIN_DATA_DIR": str(data_dir), "PYTHONPATH": str(REPO)}
+    return subprocess.run([sys.executable, "-m", "worker", "--check"], cwd=REPO, env=env,
+                          capture_output=True, text=True, timeout=60)
+
+
+def test_check_fails_without_schema_and_passes_after_migration(tmp_path):
+    (tmp_path / "tmp").mkdir()
+    r = check(tmp_path)
+    assert r.returncode == 1 and "schema version 0" in r.stderr
+    migrate(Database(f"sqlite:///{tmp_path / 'stereotwin.db'}"))
+    r = check(tmp_path)
+    assert r.returncode == 0 and r.stdout.strip() == "ok"
