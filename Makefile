@@ -18,15 +18,17 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 setup: $(STAMP)
+	bash scripts/install_browser.sh --node-only
 
 serve: setup
 	$(PY) -m app.serve
 
 test: setup
+	bash scripts/install_browser.sh
 	$(PY) -m pytest -n 2 --dist loadfile $(PYTEST_ARGS)
 
 bench: setup
-	for f in bench/bench_*.py; do $(PY) $$f || exit 1; done
+	status=0; for f in bench/bench_*.py; do $(PY) $$f || status=1; done; exit $$status
 
 clean:
 	rm -rf $(VENV)
