@@ -152,9 +152,9 @@ class PackingParameters:
             raise ParameterError("voxel_size_nm must be positive")
 
     def to_dict(self) -> dict:
-        from stereotwin.twins.mesh import json_safe
+        from stereotwin.jsonable import to_jsonable
 
-        return json_safe(asdict(self))
+        return to_jsonable(asdict(self))
 
     @classmethod
     def from_dict(cls, d: dict) -> "PackingParameters":

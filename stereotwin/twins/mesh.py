@@ -29,25 +29,11 @@ from pathlib import Path
 import numpy as np
 
 from stereotwin.errors import ParameterError
+from stereotwin.jsonable import to_jsonable
 
 #: Default triangle budget of an exported twin.
 DEFAULT_TRIANGLE_BUDGET = 100_000
 _TRIANGLES_PER_FACE_AREA = 3.0  # measured: marching cubes on a digitised ball
-
-
-def json_safe(obj):
-    """Recursively convert numpy scalars/arrays and tuples into JSON-compatible values."""
-    if isinstance(obj, dict):
-        return {str(k): json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [json_safe(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return json_safe(obj.tolist())
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    return obj
 
 
 def auto_step(surface_area_nm2: float, voxel_size_nm: float, triangle_budget: int) -> int:
@@ -162,7 +148,7 @@ def write_glb(mesh, path, metadata: dict | None = None) -> Path:
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    meta = json_safe(dict(metadata or {}))
+    meta = to_jsonable(dict(metadata or {}))
     meta.setdefault("length_unit", "nm")
     scene = trimesh.Scene()
     scene.add_geometry(mesh, geom_name="twin", node_name="twin")

@@ -48,7 +48,8 @@ from stereotwin.twins.calibration import PackingParameters, hull_radius_table
 from stereotwin.twins.histograms import (
     KEYS_3D, PROJECTION_KEYS, comparison_histograms, histograms_3d, plot_histograms,
 )
-from stereotwin.twins.mesh import DEFAULT_TRIANGLE_BUDGET, json_safe
+from stereotwin.jsonable import to_jsonable
+from stereotwin.twins.mesh import DEFAULT_TRIANGLE_BUDGET
 from stereotwin.twins.scenario import Scenario
 from stereotwin.twins.voxels import DEFAULT_VOXEL_SIZE_NM
 
@@ -110,7 +111,7 @@ class TwinSet:
         return [self.out_dir / r["glb"] for r in self.records if r.get("glb")]
 
     def to_dict(self) -> dict:
-        return json_safe({
+        return to_jsonable({
             "seed": self.seed, "count": self.count, "voxel_size_nm": self.voxel_size_nm,
             "projection_pixel_size_nm": self.projection_pixel_size_nm,
             "parameters": self.parameters, "scenario": self.scenario,
@@ -197,7 +198,7 @@ def _run_twin(spec: dict) -> dict:
     t3 = time.perf_counter()
     record["timings_s"] = {**twin.timings_s, "projections": t2 - t1, "mesh_glb": t3 - t2,
                            "total": t3 - t0}
-    return json_safe(record)
+    return to_jsonable(record)
 
 
 def _measured_descriptors(measured, kappa: int) -> dict | None:

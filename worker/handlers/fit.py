@@ -19,7 +19,8 @@ from sqlalchemy import update
 
 from app import crud
 from app.schema import models
-from worker.handlers.common import jsonable, load_artefact_path, provenance, record_all, segmentation_input
+from stereotwin.jsonable import to_jsonable
+from worker.handlers.common import load_artefact_path, provenance, record_all, segmentation_input
 from worker.runner import JobContext, JobInterrupted, JobOutcome
 
 FIT_SHARE = 0.8  # progress fraction given to the GAN fit; the rest is the packing calibration
@@ -34,7 +35,7 @@ def thin_curves(curves: dict, max_points: int = MAX_CURVE_POINTS) -> dict:
         if not values:
             continue
         idx = np.unique(np.linspace(0, len(values) - 1, min(max_points, len(values))).round().astype(int))
-        out[name] = {"index": idx.tolist(), "values": jsonable([values[i] for i in idx])}
+        out[name] = {"index": idx.tolist(), "values": to_jsonable([values[i] for i in idx])}
     return out
 
 
@@ -67,10 +68,10 @@ def load_masks(ctx: JobContext, conn, highres: dict[str, list[int]]):
 
 def as_dict(obj) -> dict:
     if hasattr(obj, "to_dict"):
-        return jsonable(obj.to_dict())
+        return to_jsonable(obj.to_dict())
     if dataclasses.is_dataclass(obj):
-        return jsonable(dataclasses.asdict(obj))
-    return jsonable(dict(vars(obj)))
+        return to_jsonable(dataclasses.asdict(obj))
+    return to_jsonable(dict(vars(obj)))
 
 
 def fraction_of(report) -> tuple[float | None, str | None]:
@@ -161,7 +162,7 @@ def run(ctx: JobContext) -> JobOutcome:
     curves = thin_curves(hull.curves)
     prov = provenance(
         ctx, inputs=inputs, parameters=params, seeds={"fit": config.seed, "calibration": int(params["seed"])},
-        fit=jsonable(hull.provenance), fit_config=jsonable(config.to_dict()),
+        fit=to_jsonable(hull.provenance), fit_config=to_jsonable(config.to_dict()),
         outputs={"hull_model.pt": stored.sha256},
     )
     r_sphere_nm = float(packing.r_sphere_nm)

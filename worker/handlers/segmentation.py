@@ -20,7 +20,8 @@ from sqlalchemy import delete, update
 
 from app import crud
 from app.schema import particles, segmentations
-from worker.handlers.common import jsonable, load_artefact_path, npz_bytes, provenance, record_all
+from stereotwin.jsonable import to_jsonable
+from worker.handlers.common import load_artefact_path, npz_bytes, provenance, record_all
 from worker.runner import JobContext, JobOutcome
 
 KAPPA_PUBLIC = 128
@@ -80,11 +81,11 @@ def run(ctx: JobContext) -> JobOutcome:
             "centroid_row": float(p.centroid_px[0]), "centroid_col": float(p.centroid_px[1]),
             "area_nm2": float(p.area_nm2),
             "radius_function_nm": [round(float(x), 5) for x in r_nm[i]],
-            "descriptors": jsonable({k: np.asarray(v)[i] for k, v in desc.items()}),
+            "descriptors": to_jsonable({k: np.asarray(v)[i] for k, v in desc.items()}),
         })
     summary.update(n_particles=len(rows), n_accepted=sum(r["accepted"] for r in rows),
                    threshold=float(result.threshold), polarity=result.polarity,
-                   segmenter_parameters=jsonable(result.parameters))
+                   segmenter_parameters=to_jsonable(result.parameters))
     prov = provenance(
         ctx,
         inputs=[{"image_id": image.id, "sha256": image.sha256, "pixel_size_nm": px,

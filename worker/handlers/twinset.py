@@ -16,7 +16,8 @@ from sqlalchemy import delete, update
 
 from app import crud
 from app.schema import twins, twinsets
-from worker.handlers.common import jsonable, load_artefact_path, provenance, record_all, segmentation_input
+from stereotwin.jsonable import to_jsonable
+from worker.handlers.common import load_artefact_path, provenance, record_all, segmentation_input
 from worker.handlers.fit import StagedProgress, load_measured
 from worker.runner import JobContext, JobOutcome
 
@@ -49,7 +50,7 @@ def run(ctx: JobContext) -> JobOutcome:
                         voxel_size_nm=float(ts.voxel_size_nm), measured=measured, scenario=ts.scenario,
                         progress=on_twin, out_dir=out_dir, max_workers=workers, model_name=model.id)
     ctx.progress(0.96, "storing meshes and figures", force=True)
-    records = [jsonable(r) for r in result.records]
+    records = [to_jsonable(r) for r in result.records]
     files = []
     for rec in records:
         glb = rec.pop("glb", None)
@@ -58,12 +59,12 @@ def run(ctx: JobContext) -> JobOutcome:
         files.append((f"twin-{int(rec['index'])}.glb", ctx.store_file(out_dir / glb, ".glb"), "model/gltf-binary"))
     for name, path in result.figures.items():
         files.append((f"figure-{name}.png", ctx.store_file(Path(path), ".png"), "image/png"))
-    histograms = jsonable(result.histograms)
-    summary = {"count": len(records), "packing": jsonable(result.parameters), "scenario": result.scenario,
+    histograms = to_jsonable(result.histograms)
+    summary = {"count": len(records), "packing": to_jsonable(result.parameters), "scenario": result.scenario,
                "projection_pixel_size_nm": result.projection_pixel_size_nm, "figures": sorted(result.figures)}
     prov = provenance(ctx, inputs=inputs,
                       parameters={"count": ts.count, "voxel_size_nm": ts.voxel_size_nm, "scenario": ts.scenario,
-                                  "packing": jsonable(result.parameters)},
+                                  "packing": to_jsonable(result.parameters)},
                       seeds={"twinset": int(ts.seed), "per_twin": [int(r["seed"]) for r in records]},
                       outputs={name: s.sha256 for name, s, _ in files})
 
