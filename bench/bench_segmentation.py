@@ -31,6 +31,7 @@ Usage: ``.venv/bin/python bench/bench_segmentation.py [--size 4096] [--particles
 from __future__ import annotations
 
 import argparse
+import inspect
 import json
 import math
 import os
@@ -139,6 +140,7 @@ def _classify_regionprops_loop(m):
         dmax = float(dist.max())
         hdepth = max(m["core_depth_min_px"], m["core_depth_frac"] * dmax)
         n_cores = S._h_maxima_count(dist, hdepth)
+        neck = S._neck_ratio(dist, hdepth) if n_cores >= 2 else 1.0
         star = S._star_defect(np.pad(mk, 1), cen + 1.0, m["star_rays"], 0.5)
         misfit = math.nan
         if m["thickness_model"] is not None:
@@ -157,7 +159,9 @@ def _classify_regionprops_loop(m):
             flags.append("too_small")
         touching = int(m["n_touch"][pid - 1])
         tmax = m["thickness_misfit_max"]
-        if (solidity < m["solidity_min"] or n_cores >= 2 or near is not None or touching > 0
+        neck_max = m["core_neck_ratio_max"]
+        cores = n_cores >= 2 and (neck_max is None or neck < neck_max)
+        if (solidity < m["solidity_min"] or cores or near is not None or touching > 0
                 or (tmax is not None and misfit > tmax)):
             flags.append("agglomerate")
         if star > m["star_tolerance_px"]:
@@ -173,7 +177,7 @@ def _classify_regionprops_loop(m):
             solidity=float(solidity), n_cores=int(n_cores), core_depth_px=float(hdepth),
             max_distance_px=dmax, star_defect_px=float(star), neighbour_gap_px=near,
             touching_components=touching, thickness_misfit=float(misfit),
-            mean_intensity=mean_int,
+            mean_intensity=mean_int, neck_ratio=float(neck),
         ))
     return records
 
@@ -285,11 +289,9 @@ def main(argv=None) -> int:
           f"on {os.cpu_count()} cores")
 
     # segment_lowres' defaults, as the keyword arguments of the private stages
-    kw = dict(smoothing_sigma_px=1.0, background_sigma_nm=None, polarity="auto",
-              min_area_nm2=20.0, solidity_min=0.90, core_depth_frac=0.0, core_depth_min_px=0.75,
-              star_tolerance_px=1.5, star_rays=256, neighbour_gap_px=2.0, edge="otsu",
-              local_k_sigma=5.0, touch_k_sigma=3.0, local_background_nm=50.0,
-              thickness_model="auto", thickness_misfit_max=0.16, connectivity=2, fill_holes=True)
+    from stereotwin.segmentation import segment_lowres
+    kw = {name: par.default for name, par in inspect.signature(segment_lowres).parameters.items()
+          if par.kind is inspect.Parameter.KEYWORD_ONLY}
 
     # warm-up on a 512 x 512 crop (imports, first-call allocations) for both methods
     warm = np.ascontiguousarray(image[:512, :512])

@@ -31,7 +31,12 @@ Choices where the paper is silent (each one a parameter):
 - **Rejection reasons**, first match wins: ``'border'`` (bounding box touches the image edge:
   the projection is cut), ``'too_small'`` (area below ``min_area_nm2``), ``'agglomerate'``
   (any of: solidity below ``solidity_min``; two or more distance-transform maxima of depth
-  >= ``max(core_depth_min_px, core_depth_frac * max distance)`` (h-maxima); another component
+  >= ``max(core_depth_min_px, core_depth_frac * max distance)`` (h-maxima) joined by a neck,
+  i.e. a saddle of the distance transform below ``core_neck_ratio_max`` (0.7) of the lower
+  core's peak (``neck_ratio``, :func:`_neck_ratio`; without a neck, several cores are the
+  ridge of one elongated or irregular particle: two cores alone, with the old thickness
+  cutoff 0.16, rejected 5-13 % of isolated hull-field bodies, the most elongated, a bias
+  towards round projections); another component
   closer than ``neighbour_gap_px``; another component joined to it by pixels that depart
   from the local background by more than ``touch_k_sigma`` noise sigmas, i.e. particles
   that touch in the specimen but were split by the threshold; a projected thickness that
@@ -43,9 +48,10 @@ Choices where the paper is silent (each one a parameter):
   ``ParticleRecord.flags``. Shape alone cannot see an overlap of 10-60 % of the smaller
   particle (solidity stays at 0.93-0.98, the distance transform often keeps one maximum);
   the thickness test is what separates them on mass-thickness images (measured on the
-  synthetic generator: misfit <= 0.09 for every isolated particle, >= 0.27 for every
-  overlapping pair; threshold 0.16). Defaults were chosen on the synthetic generator and
-  are reported with their measured effect in ``docs/segmentation.md``.
+  synthetic generator: misfit <= 0.09 for every isolated default particle, up to 0.26 for
+  isolated non-ellipsoidal bodies of the hull reference field, >= 0.195 for overlapping
+  pairs; threshold 0.185). Defaults were chosen on the synthetic generator and the hull
+  reference field and are reported with their measured effect in ``docs/segmentation.md``.
 - **Edge** (READING.md item 13): in bright field the thin rim of a particle is faint, so the
   global Otsu threshold, halfway between particle and background grey levels, puts the
   outline inside the true edge (measured: -1.8 px in radius, -19 % in area at 0.678 nm/px).
@@ -157,6 +163,11 @@ class ParticleRecord:
         0.25-0.4 for two stacked (overlapping) ones; see :func:`_thickness_misfit`.
     mean_intensity : float
         Mean grey value of the (unsmoothed) image over the component (summed in float64).
+    neck_ratio : float
+        For two or more cores: min over the cores but the highest of (distance-transform level
+        of the saddle through which the core joins a higher one) / (the core's own peak
+        distance), see :func:`_neck_ratio`; 1.0 for one core. Low (< 0.5) at the neck of two
+        touching particles, 0.8-0.95 along one elongated particle.
     """
 
     id: int
@@ -181,6 +192,7 @@ class ParticleRecord:
     touching_components: int
     thickness_misfit: float
     mean_intensity: float
+    neck_ratio: float = 1.0
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready dict (plain Python numbers, lists for tuples, ``None`` for inf)."""
@@ -547,6 +559,68 @@ def _h_maxima_count(dist: np.ndarray, h: float) -> int:
     return max(1, int(sklabel(lm, connectivity=2).max()))
 
 
+def _neck_ratio(dist: np.ndarray, h: float) -> float:
+    """How deep the neck between distance-transform cores is, relative to the cores.
+
+    The cores are those of :func:`_h_maxima_count` (regional maxima of the reconstruction
+    of ``dist - h`` under ``dist``, 8-connected). For each core but the highest, with peak
+    ``p`` (largest ``dist`` on it), the saddle ``s`` is the highest level ``t`` at which the
+    core and a higher (or an equal, earlier) core lie in one 8-connected component of
+    ``dist >= t``. Returns ``min s / p`` over those cores (1.0 for fewer than two cores).
+
+    Two touching or barely overlapping particles meet at a neck: ``s / p`` is the neck's
+    half-width over the smaller particle's inscribed radius (measured < 0.6). Along one
+    elongated or irregular particle the distance transform has several maxima on a ridge
+    whose saddles stay near the peaks (measured 0.79-0.95 on isolated bodies of the hull
+    reference field), as does an overlap of more than about half of the smaller particle
+    (two discs of radius R at distance d: ``s / p = sqrt(1 - d^2 / 4 R^2)``), which the
+    thickness test catches instead.
+
+    Parameters
+    ----------
+    dist : (h, w) float ndarray
+        Distance transform of one component (0 outside), px.
+    h : float
+        Core depth, px.
+
+    Returns
+    -------
+    float
+        In (0, 1].
+    """
+    from skimage.morphology import local_maxima, reconstruction
+
+    struct = np.ones((3, 3), dtype=bool)
+    if float(dist.max()) <= h:
+        return 1.0
+    rec = reconstruction(dist - h, dist, method="dilation")
+    lm = local_maxima(rec, connectivity=2, allow_borders=True) & (dist > h)
+    lab, n = ndi.label(lm, structure=struct)
+    if n < 2:
+        return 1.0
+    peaks = np.asarray(ndi.maximum(dist, lab, index=np.arange(1, n + 1)), dtype=np.float64)
+    order = np.argsort(-peaks, kind="stable")
+    levels = np.unique(dist[dist > 0])
+    ratio = 1.0
+    for rank in range(1, n):
+        i = int(order[rank])
+        mine = lab == i + 1
+        higher = np.isin(lab, order[:rank] + 1)
+        lv = levels[levels <= peaks[i]]
+        lo, hi = 0, lv.size - 1   # at lv[0] the whole component is one set: connected
+        while lo < hi:            # largest level index at which they are connected
+            mid = (lo + hi + 1) // 2
+            cl, _ = ndi.label(dist >= lv[mid], structure=struct)
+            own = cl[mine]
+            own = own[own > 0]
+            if own.size and np.isin(cl[higher], own).any():
+                lo = mid
+            else:
+                hi = mid - 1
+        ratio = min(ratio, float(lv[lo] / peaks[i]))
+    return ratio
+
+
 def _thickness_misfit(mask, dist, work, bg, model, min_depth_px=2.0) -> float:
     """How far a component's projected thickness is from that of one convex particle.
 
@@ -637,7 +711,7 @@ def _prepare(image, pixel_size_nm, *, smoothing_sigma_px, background_sigma_nm, p
              min_area_nm2, solidity_min, core_depth_frac, core_depth_min_px, star_tolerance_px,
              star_rays, neighbour_gap_px, edge, local_k_sigma, touch_k_sigma,
              local_background_nm, thickness_model, thickness_misfit_max, connectivity,
-             fill_holes) -> dict:
+             fill_holes, core_neck_ratio_max=None) -> dict:
     """Validation and the whole-image stages: smoothing, threshold, polarity, local background,
     edge, holes, labels and the touching test. Returns the labels, threshold, polarity,
     parameters and the keyword arguments of :func:`_measure` (the per-component stage).
@@ -654,6 +728,10 @@ def _prepare(image, pixel_size_nm, *, smoothing_sigma_px, background_sigma_nm, p
     if core_depth_frac >= 1:
         raise ParameterError(f"core_depth_frac must be in [0, 1), got {core_depth_frac}")
     core_depth_min_px = _positive("core_depth_min_px", core_depth_min_px)
+    core_neck_ratio_max = _positive("core_neck_ratio_max", core_neck_ratio_max, allow_zero=True,
+                                    allow_none=True)
+    if core_neck_ratio_max is not None and core_neck_ratio_max > 1:
+        raise ParameterError(f"core_neck_ratio_max must be in [0, 1] or None, got {core_neck_ratio_max}")
     star_tolerance_px = _positive("star_tolerance_px", star_tolerance_px, allow_zero=True)
     if isinstance(star_rays, bool) or not isinstance(star_rays, (int, np.integer)) or star_rays < 8:
         raise ParameterError(f"star_rays must be an int >= 8, got {star_rays!r}")
@@ -681,6 +759,7 @@ def _prepare(image, pixel_size_nm, *, smoothing_sigma_px, background_sigma_nm, p
         solidity_min=solidity_min,
         core_depth_frac=core_depth_frac,
         core_depth_min_px=core_depth_min_px,
+        core_neck_ratio_max=core_neck_ratio_max,
         star_tolerance_px=star_tolerance_px,
         star_rays=int(star_rays),
         neighbour_gap_px=neighbour_gap_px,
@@ -773,6 +852,7 @@ def _prepare(image, pixel_size_nm, *, smoothing_sigma_px, background_sigma_nm, p
         solidity_min=solidity_min, core_depth_frac=core_depth_frac,
         core_depth_min_px=core_depth_min_px, star_tolerance_px=star_tolerance_px,
         star_rays=int(star_rays), neighbour_gap_px=neighbour_gap_px,
+        core_neck_ratio_max=core_neck_ratio_max,
     )
     return dict(labels=labels, pixel_size_nm=pixel_size_nm, threshold=float(threshold),
                 polarity=pol, params=params, measure=measure)
@@ -918,7 +998,7 @@ def _convex_lattice_counts(comp, mrow, lrow, col, n, area):
 def _measure(labels, img, pixel_size_nm, params, *, n_touch, work, bg_map, thickness_model,
              thickness_misfit_max, min_area_nm2, solidity_min,
              core_depth_frac, core_depth_min_px, star_tolerance_px, star_rays,
-             neighbour_gap_px) -> list[ParticleRecord]:
+             neighbour_gap_px, core_neck_ratio_max=None) -> list[ParticleRecord]:
     """Per-component measures, vectorised over all components.
 
     Every measure is the one of the per-component definitions (:func:`_convex_lattice_count`,
@@ -1033,6 +1113,14 @@ def _measure(labels, img, pixel_size_nm, params, *, n_touch, work, bg_map, thick
         per = np.bincount(comp_of_max[1:], minlength=n + 1)[1:]
         n_cores[cand] = np.maximum(1, per[cand])
         del D2, hpix, owner, rec, lm, mlab
+    # neck between the cores: per component, on its own box of the distance canvas (the
+    # padded crop of the per-component definition); only the few with two or more cores
+    neck = np.ones(n)
+    for k in np.flatnonzero(n_cores >= 2).tolist():
+        a, b = int(row0[k]), int(col0[k])
+        box = D[a:a + int(r1[k] - r0[k]) + 2, b:b + int(c1[k] - c0[k]) + 2]
+        neck[k] = _neck_ratio(np.where(canvas[a:a + box.shape[0], b:b + box.shape[1]] == pids[k],
+                                       box, 0.0), float(hdepth[k]))
     del D
 
     # another component within neighbour_gap_px: only pixels at most that far from the
@@ -1074,7 +1162,10 @@ def _measure(labels, img, pixel_size_nm, params, *, n_touch, work, bg_map, thick
         mis = float(misfit[k])
         stacked = thickness_misfit_max is not None and mis > thickness_misfit_max
         nr = float(neighbour_gap_px) if near[k] else None
-        if (solidity[k] < solidity_min or n_cores[k] >= 2 or nr is not None or touching > 0
+        # two cores are an agglomerate only with a neck between them (None: any two cores)
+        cores = n_cores[k] >= 2 and (core_neck_ratio_max is None
+                                     or neck[k] < core_neck_ratio_max)
+        if (solidity[k] < solidity_min or cores or nr is not None or touching > 0
                 or stacked):
             flags.append("agglomerate")
         if star[k] > star_tolerance_px:
@@ -1091,7 +1182,7 @@ def _measure(labels, img, pixel_size_nm, params, *, n_touch, work, bg_map, thick
             solidity=float(solidity[k]), n_cores=int(n_cores[k]), core_depth_px=float(hdepth[k]),
             max_distance_px=float(dmax[k]), star_defect_px=float(star[k]), neighbour_gap_px=nr,
             touching_components=touching, thickness_misfit=mis,
-            mean_intensity=float(mean_int[k]),
+            mean_intensity=float(mean_int[k]), neck_ratio=float(neck[k]),
         ))
     return records
 
@@ -1253,6 +1344,7 @@ def segment_lowres(
     solidity_min: float = 0.90,
     core_depth_frac: float = 0.0,
     core_depth_min_px: float = 0.75,
+    core_neck_ratio_max: float | None = 0.7,
     star_tolerance_px: float = 1.5,
     star_rays: int = 256,
     neighbour_gap_px: float = 2.0,
@@ -1261,7 +1353,7 @@ def segment_lowres(
     touch_k_sigma: float = 3.0,
     local_background_nm: float = 50.0,
     thickness_model: str | None = "auto",
-    thickness_misfit_max: float | None = 0.16,
+    thickness_misfit_max: float | None = 0.185,
     connectivity: int = 2,
     fill_holes: bool = True,
 ) -> Segmentation:
@@ -1285,7 +1377,13 @@ def segment_lowres(
         Components of lower solidity are rejected as ``'agglomerate'``.
     core_depth_frac, core_depth_min_px : float
         Depth ``h = max(core_depth_min_px, core_depth_frac * max distance)`` of the
-        distance-transform maxima that count as cores; two or more cores = agglomerate.
+        distance-transform maxima that count as cores.
+    core_neck_ratio_max : float in [0, 1] or None
+        Two or more cores make an agglomerate only when a core joins a higher one through a
+        saddle lower than this fraction of its own peak distance (``neck_ratio``, a neck
+        between two particles); None: any two cores (the rule before 2026-12). Elongated or
+        irregular single particles have several cores on one ridge (``neck_ratio``
+        0.79-0.95), touching pairs a neck (< 0.6); see docs/segmentation.md.
     star_tolerance_px : float
         A ray from the centroid may re-enter the mask at most this far (px) beyond where it
         first left it; beyond, the component is ``'not_star_shaped'``.
@@ -1309,7 +1407,9 @@ def segment_lowres(
         None: no stacking test).
     thickness_misfit_max : float or None
         Components whose ``thickness_misfit`` exceeds this are agglomerates (stacked
-        particles); None disables the test.
+        particles); None disables the test. 0.185: isolated bodies of the hull reference
+        field reach 0.26 (0.16 rejected 5-11 % of them, the most elongated), overlapping
+        pairs go down to 0.195 (docs/segmentation.md).
     connectivity : {1, 2}
         Pixel connectivity of the components (2 = 8-neighbours).
     fill_holes : bool
@@ -1330,7 +1430,8 @@ def segment_lowres(
         image, pixel_size_nm, smoothing_sigma_px=smoothing_sigma_px,
         background_sigma_nm=background_sigma_nm, polarity=polarity, min_area_nm2=min_area_nm2,
         solidity_min=solidity_min, core_depth_frac=core_depth_frac,
-        core_depth_min_px=core_depth_min_px, star_tolerance_px=star_tolerance_px,
+        core_depth_min_px=core_depth_min_px, core_neck_ratio_max=core_neck_ratio_max,
+        star_tolerance_px=star_tolerance_px,
         star_rays=star_rays, neighbour_gap_px=neighbour_gap_px, edge=edge,
         local_k_sigma=local_k_sigma, touch_k_sigma=touch_k_sigma,
         local_background_nm=local_background_nm, thickness_model=thickness_model,
@@ -1394,7 +1495,8 @@ def segment_highres(
     seg = _segment(
         image, pixel_size_nm, smoothing_sigma_px=smoothing_sigma_px,
         background_sigma_nm=background_sigma_nm, polarity=polarity, min_area_nm2=min_area_nm2,
-        solidity_min=0.0, core_depth_frac=0.2, core_depth_min_px=2.0, star_tolerance_px=1.5,
+        solidity_min=0.0, core_depth_frac=0.2, core_depth_min_px=2.0, core_neck_ratio_max=None,
+        star_tolerance_px=1.5,
         star_rays=256, neighbour_gap_px=0.0, edge=edge, local_k_sigma=local_k_sigma,
         touch_k_sigma=0.0, local_background_nm=local_background_nm,
         thickness_model=None, thickness_misfit_max=None,

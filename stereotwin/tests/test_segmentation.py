@@ -215,6 +215,8 @@ def test_overlay_png(drawn):
         dict(solidity_min=1.5),
         dict(core_depth_frac=1.0),
         dict(core_depth_min_px=0.0),
+        dict(core_neck_ratio_max=1.5),
+        dict(core_neck_ratio_max=-0.1),
         dict(star_rays=4),
         dict(edge="canny"),
         dict(local_k_sigma=0.0),
@@ -445,6 +447,7 @@ def _reference_records(m):
             solidity=min(1.0, rr.size / S._convex_lattice_count(mk)) if rr.size > 2 else 1.0,
             max_distance_px=float(dist.max()),
             n_cores=S._h_maxima_count(dist, hdepth),
+            neck_ratio=S._neck_ratio(dist, hdepth) if S._h_maxima_count(dist, hdepth) >= 2 else 1.0,
             star_defect_px=S._star_defect(mp, cen + 1.0, m["star_rays"], 0.5),
             thickness_misfit=math.nan,
             near=False,
@@ -470,6 +473,7 @@ def _assert_matches_reference(records, ref):
         assert p.centroid_px == r["centroid_px"], p.id
         assert p.max_distance_px == r["max_distance_px"], p.id
         assert p.n_cores == r["n_cores"], p.id
+        assert p.neck_ratio == r["neck_ratio"], p.id
         assert p.star_defect_px == r["star_defect_px"], p.id
         assert (p.neighbour_gap_px is not None) == r["near"], p.id
         # solidity: hull area exact (half-integers) here, Qhull's in the reference, perimeter
@@ -488,9 +492,10 @@ def _prepared(image, **kw):
 
     args = dict(smoothing_sigma_px=1.0, background_sigma_nm=None, polarity="auto",
                 min_area_nm2=20.0, solidity_min=0.90, core_depth_frac=0.0, core_depth_min_px=0.75,
+                core_neck_ratio_max=0.7,
                 star_tolerance_px=1.5, star_rays=256, neighbour_gap_px=2.0, edge="otsu",
                 local_k_sigma=5.0, touch_k_sigma=3.0, local_background_nm=50.0,
-                thickness_model="auto", thickness_misfit_max=0.16, connectivity=2, fill_holes=True)
+                thickness_model="auto", thickness_misfit_max=0.185, connectivity=2, fill_holes=True)
     args.update(kw)
     return S._prepare(image, PX_LR, **args)
 
@@ -537,8 +542,9 @@ def test_vectorised_measures_on_awkward_shapes():
     img = np.where(lab > 0, 600.0, 1000.0).astype(np.float32)
     m = dict(labels=lab, img=img, pixel_size_nm=PX_LR, params={}, n_touch=np.zeros(n, np.int64),
              work=img, bg_map=np.full(img.shape, 1000.0, np.float32), thickness_model="beer_lambert",
-             thickness_misfit_max=0.16, min_area_nm2=0.0, solidity_min=0.9, core_depth_frac=0.0,
-             core_depth_min_px=0.75, star_tolerance_px=1.5, star_rays=256, neighbour_gap_px=2.0)
+             thickness_misfit_max=0.185, min_area_nm2=0.0, solidity_min=0.9, core_depth_frac=0.0,
+             core_depth_min_px=0.75, star_tolerance_px=1.5, star_rays=256, neighbour_gap_px=2.0,
+             core_neck_ratio_max=0.7)
     records = S._measure(**m)
     ref = _reference_records(m)
     _assert_matches_reference(records, ref)
@@ -562,3 +568,73 @@ def test_upsample_linear_is_zoom():
         assert got.dtype == np.float32 and got.shape == (h, w)
         # the same linear interpolation; float32 output (rel. 6e-8)
         np.testing.assert_allclose(got, ref, rtol=2e-7)
+
+
+# --------------------------------------------------------------------------- neck and shape bias
+
+
+def test_neck_ratio_of_two_discs():
+    """Two discs of radius R at distance d: saddle / peak = sqrt(1 - d^2 / (4 R^2))."""
+    from stereotwin import segmentation as S
+
+    R = 20.0
+    yy, xx = np.mgrid[:80, :120].astype(float)
+    got = []
+    for d in (24.0, 30.0, 36.0):
+        m = (np.hypot(yy - 40, xx - 60 + d / 2) <= R) | (np.hypot(yy - 40, xx - 60 - d / 2) <= R)
+        dist = ndi.distance_transform_edt(np.pad(m, 1))
+        assert S._h_maxima_count(dist, 0.75) == 2
+        ratio = S._neck_ratio(dist, 0.75)
+        exact = np.sqrt(1 - d * d / (4 * R * R))
+        # the distances are measured to background pixel centres, 0.5-1.5 px beyond the
+        # continuous edge, relatively more at the narrower saddle: measured +0.013..+0.049
+        assert exact - 0.01 < ratio < exact + 0.06, (d, ratio, exact)
+        got.append(ratio)
+    assert got[0] > got[1] > got[2]
+    one = np.hypot(yy - 40, xx - 60) <= R
+    assert S._neck_ratio(ndi.distance_transform_edt(np.pad(one, 1)), 0.75) == 1.0
+
+
+@pytest.fixture(scope="module")
+def hull_field_scene():
+    """150 isolated bodies of the hull reference field (non-ellipsoidal, elongation ~0.71),
+    rendered as the hull recovery experiment renders them (stereotwin.hull.recovery)."""
+    from stereotwin.hull.recovery import hull_radius_fn
+    from stereotwin.hull.reference import CorrelatedHullField
+    from stereotwin.synthetic import render_lowres_scene
+
+    coeff = CorrelatedHullField().sample_coefficients_nm(150, seed=1)
+    return render_lowres_scene(shape=(2048, 2048), bodies=[hull_radius_fn(c) for c in coeff],
+                               seed=1000, touching_fraction=0.0, overlapping_fraction=0.0,
+                               include_border=False, gap_px=15.0)
+
+
+def test_no_elongation_bias_on_hull_field_bodies(hull_field_scene):
+    """Single elongated or irregular particles are not rejected as agglomerates."""
+    from stereotwin.descriptors2d import elongation
+    from stereotwin.radial import radius_functions
+
+    sc = hull_field_scene
+    iso = sorted(sc.isolated_ids)
+    assert len(iso) == 150
+    el = dict(zip(iso, np.asarray(elongation(radius_functions(sc.labels, ids=iso, kappa=128).radii_px))))
+    el_all = np.mean(list(el.values()))
+    for edge in ("otsu", "local"):
+        seg = segment_lowres(sc.image, sc.pixel_size_nm, edge=edge)
+        precision, recall, pairs = _match(sc, seg)
+        el_acc = np.mean([el[t] for _, t in pairs])
+        # measured (docs/segmentation.md): recall 0.980 (otsu) / 0.973 (local), accepted mean
+        # elongation +0.003 / +0.006 above all 150 (0.713); before the neck rule and the
+        # 0.185 thickness cutoff: recall 0.953 / 0.907, +0.010 / +0.009, the rejected ones
+        # 0.51 / 0.62. The bars fail the old rule on recall.
+        assert precision >= 0.97, (edge, precision)
+        assert recall >= 0.96, (edge, recall)
+        assert abs(el_acc - el_all) < 0.008, (edge, el_acc, el_all)
+        # isolated bodies with several distance-transform cores (measured 5 / 4): no neck,
+        # so the cores alone never reject them (those rejected have thickness_misfit > 0.185)
+        _, _, all_pairs = _match(sc, seg.with_overrides({p.id: True for p in seg.particles}))
+        multi = [seg.record(s) for s, _ in all_pairs if seg.record(s).n_cores >= 2]
+        assert len(multi) >= 3
+        for p in multi:
+            assert p.neck_ratio >= 0.7, (edge, p.id, p.neck_ratio)
+            assert p.accepted or p.thickness_misfit > 0.185, (edge, p.id, p.flags)
