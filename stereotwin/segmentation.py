@@ -89,6 +89,7 @@ from scipy import ndimage as ndi
 from scipy.spatial import ConvexHull, QhullError
 
 from .errors import ConstantImageError, ImageError, NonFiniteImageError, ParameterError
+from .jsonable import to_jsonable
 
 __all__ = [
     "REASONS",
@@ -198,7 +199,7 @@ class ParticleRecord:
         """JSON-ready dict (plain Python numbers, lists for tuples, ``None`` for inf)."""
         out = {}
         for f in dataclasses.fields(self):
-            out[f.name] = _jsonable(getattr(self, f.name))
+            out[f.name] = to_jsonable(getattr(self, f.name))
         return out
 
 
@@ -318,21 +319,6 @@ class Segmentation:
 
 
 # --------------------------------------------------------------------------- helpers
-
-
-def _jsonable(v):
-    if isinstance(v, (bool, np.bool_)):
-        return bool(v)
-    if isinstance(v, (int, np.integer)):
-        return int(v)
-    if isinstance(v, (float, np.floating)):
-        v = float(v)
-        return v if math.isfinite(v) else None
-    if isinstance(v, (tuple, list, np.ndarray)):
-        return [_jsonable(x) for x in v]
-    if isinstance(v, dict):
-        return {str(k): _jsonable(x) for k, x in v.items()}
-    return v
 
 
 def _positive(name, value, *, allow_zero=False, allow_none=False):
@@ -703,7 +689,7 @@ def _finish(prep: dict, particles: list[ParticleRecord]) -> Segmentation:
         pixel_size_nm=prep["pixel_size_nm"],
         threshold=prep["threshold"],
         polarity=prep["polarity"],
-        parameters=_jsonable(prep["params"]),
+        parameters=to_jsonable(prep["params"]),
     )
 
 
