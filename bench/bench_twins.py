@@ -19,9 +19,14 @@
 4. ``--equivalence``: the stall-based stopping rule against the paper's
    10,000-iteration cap on the same hulls and initial points (descriptor
    differences relative to the spread between packing seeds).
+5. ``--verlet`` (alone; writes ``bench_twins_verlet.{json,md}``): Verlet neighbour lists
+   (all pairs within 2r + skin, rebuilt by an exact displacement rule) against the
+   per-iteration cKDTree on a recorded trajectory of the 30 nm packing: nearest-neighbour
+   indices and distances compared bit for bit on every iteration, cost per iteration
+   for several skins.
 
 Usage: ``python bench/bench_twins.py [--quick] [--equivalence] [--parallel N] [--stall-60]
-[--skip-60] [--out bench/out]``.
+[--skip-60] [--out bench/out]``; ``python bench/bench_twins.py --verlet [--quick]``.
 """
 
 from __future__ import annotations
@@ -294,6 +299,171 @@ def bench_equivalence(n_hulls: int, n_seeds: int, diameter_nm: float, v: float) 
 
 
 # --------------------------------------------------------------------------------------
+def _verlet_build(P, cut):
+    """Verlet list: every pair within ``cut`` (query_pairs), laid out as an (n, K) table of
+    pair ids per centre, neighbours in index order (argmin ties -> lowest index)."""
+    from scipy.spatial import cKDTree
+
+    n = P.shape[0]
+    pr = cKDTree(P).query_pairs(cut, output_type="ndarray")
+    i, j = pr[:, 0].copy(), pr[:, 1].copy()
+    m = i.size
+    rows, nb = np.concatenate([i, j]), np.concatenate([j, i])
+    o = np.argsort(rows * n + nb)
+    rows, nb = rows[o], nb[o]
+    pid = np.concatenate([np.arange(m), np.arange(m)])[o]
+    cnt = np.bincount(rows, minlength=n)
+    col = np.arange(rows.size) - (np.cumsum(cnt) - cnt)[rows]
+    K = max(int(cnt.max()) if n else 1, 1)
+    PID = np.full((n, K), m, np.intp)
+    PID[rows, col] = pid
+    NB = np.full((n, K), n, np.intp)
+    NB[rows, col] = nb
+    return i, j, PID, NB, P.copy()
+
+
+def _verlet_nn(P, L, two_r):
+    """Closest other centre within 2r from the list, in the tree's output convention
+    (index n, distance inf beyond 2r); the same floating-point formula as cKDTree
+    (dz^2 + dy^2 + dx^2, then sqrt), so the distances are bit-identical."""
+    i, j, PID, NB, _ = L
+    n = P.shape[0]
+    z, y, x = P[:, 0], P[:, 1], P[:, 2]
+    dz, dy, dx = z[i] - z[j], y[i] - y[j], x[i] - x[j]
+    d2 = dz * dz
+    d2 += dy * dy
+    d2 += dx * dx
+    D = np.append(d2, np.inf)[PID]
+    am = D.argmin(axis=1)
+    ar = np.arange(n)
+    nnd = np.sqrt(D[ar, am])
+    nn = NB[ar, am]
+    far = ~(nnd < two_r)
+    nn[far] = n
+    nnd[far] = np.inf
+    return nn, nnd
+
+
+def bench_verlet(quick: bool) -> dict:
+    """Verlet neighbour lists against the per-iteration cKDTree, on a recorded trajectory
+    of the 30 nm packing (843 centres): exactness (indices and distances bit-identical to
+    the tree on every iteration) and the cost per iteration for several skins.
+
+    Rebuild rules: ``"global"`` rebuilds when the two largest displacements since the last
+    build sum to more than the skin (then no pair closer than 2r can be missing);
+    ``"partial"`` instead re-queries a fresh tree for the centres ``i`` with
+    ``disp_i + max disp > skin`` (the only ones that can miss a neighbour; exact too) and
+    rebuilds only when they exceed 30% of the centres."""
+    from scipy.spatial import cKDTree
+
+    from stereotwin.twins.packing import _jacobi, _uniform_points
+
+    v = 0.102
+    vox, origin = voxelize_hull(particle_radius_fn(30.0), voxel_size_nm=v)
+    dist = hull_distance_vox(vox)
+    geo = _Geometry(vox, dist, "gradient", -origin / v)
+    r = R_SPHERE_NM / v
+    two_r = 2 * r
+    n = int(round(3 * vox.sum() * v**3 / (4 * np.pi * R_SPHERE_NM**3)))
+    P = _uniform_points(vox, n, np.random.default_rng(1))
+    warm, its = (200, 200) if quick else (300, 700)
+    traj = [P.copy()]
+    for _ in range(warm + its):  # the packing's own Jacobi loop, one iteration at a time
+        P = _jacobi(P, geo, r, 1, False, 100, 0.01)[0]
+        traj.append(P.copy())
+    T = np.array(traj)
+    step = np.linalg.norm(T[warm + 1:] - T[warm:-1], axis=2) / r
+
+    def tree_nn(Q):
+        dd, ii = cKDTree(Q, leafsize=16, balanced_tree=False, compact_nodes=False).query(
+            Q, k=2, distance_upper_bound=two_r)
+        return ii[:, 1], dd[:, 1]
+
+    ref = [tree_nn(T[k]) for k in range(warm + 1, warm + its + 1)]
+    t_tree = []
+    for _ in range(3):
+        t0 = time.perf_counter()
+        for k in range(warm + 1, warm + its + 1):
+            tree_nn(T[k])
+        t_tree.append((time.perf_counter() - t0) / its)
+
+    def run(s, rule):
+        L = _verlet_build(T[warm], two_r + s)
+        builds, requeried, mismatch = 1, 0, 0
+        t0 = time.perf_counter()
+        out = []
+        for k in range(warm + 1, warm + its + 1):
+            Q = T[k]
+            disp = np.linalg.norm(Q - L[4], axis=1)
+            if rule == "global":
+                if np.partition(disp, n - 2)[-2:].sum() > s:
+                    L = _verlet_build(Q, two_r + s)
+                    builds += 1
+                out.append(_verlet_nn(Q, L, two_r))
+                continue
+            A = np.flatnonzero(disp + disp.max() > s)
+            if A.size > 0.3 * n:
+                L = _verlet_build(Q, two_r + s)
+                builds += 1
+                A = A[:0]
+            nn, nnd = _verlet_nn(Q, L, two_r)
+            if A.size:
+                requeried += A.size
+                dd, ii = cKDTree(Q, leafsize=16, balanced_tree=False,
+                                 compact_nodes=False).query(Q[A], k=2,
+                                                            distance_upper_bound=two_r)
+                self0 = ii[:, 0] == A
+                nn[A] = np.where(self0, ii[:, 1], ii[:, 0])
+                nnd[A] = np.where(self0, dd[:, 1], dd[:, 0])
+            out.append((nn, nnd))
+        dt = (time.perf_counter() - t0) / its
+        for (a, b), (c, d) in zip(out, ref):
+            mismatch += not (np.array_equal(a, c) and np.array_equal(b, d))
+        return {"skin_over_r": s / r, "rule": rule, "iteration_ms": 1e3 * dt,
+                "builds": builds, "iterations_per_build": its / builds,
+                "requeried_per_iteration": requeried / its,
+                "pairs": int(len(cKDTree(T[warm + its]).query_pairs(two_r + s))),
+                "mismatching_iterations": mismatch}
+
+    rows = [run(s * r, "global") for s in (1.0, 1.5, 2.0, 2.5, 3.0)]
+    rows += [run(s * r, "partial") for s in (1.5, 2.0)]
+    L = _verlet_build(T[-1], two_r + 1.5 * r)
+    t0 = time.perf_counter()
+    for _ in range(20):
+        _verlet_build(T[-1], two_r + 1.5 * r)
+    t_build = (time.perf_counter() - t0) / 20
+    t0 = time.perf_counter()
+    for _ in range(200):
+        _verlet_nn(T[-1], L, two_r)
+    t_eval = (time.perf_counter() - t0) / 200
+    return {"n_spheres": n, "r_vox": r, "iterations": its, "after_iterations": warm,
+            "tree_iteration_ms": 1e3 * min(t_tree),
+            "step_over_r_median": float(np.median(step)), "step_over_r_max": float(step.max()),
+            "pairs_within_2r": int(len(cKDTree(T[-1]).query_pairs(two_r))),
+            "skin_1_5r_build_ms": 1e3 * t_build, "skin_1_5r_list_evaluation_ms": 1e3 * t_eval,
+            "variants": rows}
+
+
+def verlet_report(e: dict) -> str:
+    lines = [f"Verlet list vs cKDTree per iteration, n={e['n_spheres']}, iterations "
+             f"{e['after_iterations']}-{e['after_iterations'] + e['iterations']} of the 30 nm "
+             f"packing (r = {e['r_vox']:.2f} voxels); tree {e['tree_iteration_ms']:.3f} ms; step "
+             f"per iteration median {e['step_over_r_median']:.2f} r, max "
+             f"{e['step_over_r_max']:.2f} r; {e['pairs_within_2r']} pairs within 2r",
+             "", "| skin | rule | pairs in list | iterations per build | re-queried centres "
+             "per it. | ms per iteration | vs tree | mismatching iterations |",
+             "|---|---|---|---|---|---|---|---|"]
+    for w in e["variants"]:
+        lines.append(f"| {w['skin_over_r']:.1f} r | {w['rule']} | {w['pairs']} | "
+                     f"{w['iterations_per_build']:.1f} | {w['requeried_per_iteration']:.0f} | "
+                     f"{w['iteration_ms']:.3f} | {w['iteration_ms'] / e['tree_iteration_ms']:.2f}x "
+                     f"| {w['mismatching_iterations']} |")
+    lines.append(f"skin 1.5 r: one build {e['skin_1_5r_build_ms']:.2f} ms, one list evaluation "
+                 f"{e['skin_1_5r_list_evaluation_ms']:.3f} ms")
+    return "\n".join(lines)
+
+
+# --------------------------------------------------------------------------------------
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="smaller sizes, fewer repeats")
@@ -309,7 +479,19 @@ def main(argv=None) -> int:
     ap.add_argument("--stall-60", action="store_true",
                     help="60 nm twin with the stall rule (the peak memory does not depend "
                          "on the iteration count; saves minutes)")
+    ap.add_argument("--verlet", action="store_true",
+                    help="only the Verlet-list measurement (bench/out/bench_twins_verlet.*)")
     args = ap.parse_args(argv)
+    if args.verlet:
+        e = bench_verlet(args.quick)
+        e["load_average"] = os.getloadavg()
+        rep = verlet_report(e) + f"\nload average {e['load_average']} on {os.cpu_count()} CPUs"
+        print(rep)
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "bench_twins_verlet.json").write_text(json.dumps(e, indent=1, default=float))
+        (out / "bench_twins_verlet.md").write_text(rep + "\n")
+        return 0
     if args.twin:
         print(json.dumps(run_one_twin(args.twin, args.iterations, args.stall, args.parallel,
                                       args.check_plain)))
