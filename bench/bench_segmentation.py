@@ -7,7 +7,7 @@ side by side in one run:
   components) followed by ``radial.radius_functions`` (kappa = 1024) of all accepted
   particles in one call;
 * (a) the plain per-particle baseline computing the same outputs: the same whole-image
-  stages (``segmentation._prepare``: smoothing, Otsu, polarity, local background, holes,
+  stages (``segmentation._pipeline._prepare``: smoothing, Otsu, polarity, local background, holes,
   labels, touching test), then a Python loop over ``skimage.measure.regionprops`` that
   classifies each region on its own crop (region image, its own distance transform,
   h-maxima, convex hull, star rays, neighbour ring, thickness fit: the per-component
@@ -104,14 +104,15 @@ def _ensure_particlespy() -> tuple[Path | None, str]:
 def _classify_regionprops_loop(m):
     """Baseline classification: one Python iteration per ``regionprops`` region.
 
-    ``m`` holds the keyword arguments of ``segmentation._measure`` (labels, images, levels
+    ``m`` holds the keyword arguments of ``segmentation._classify._measure`` (labels, images, levels
     and thresholds). Each region is measured on its own crop with the per-component
-    functions, in the frame ``segmentation._measure`` documents (bounding box padded by
+    functions, in the frame ``segmentation._classify._measure`` documents (bounding box padded by
     1 + gap), and gets a ``ParticleRecord`` built by the same rules.
     """
     from scipy import ndimage as ndi
     from skimage.measure import regionprops
     from stereotwin import segmentation as S
+    from stereotwin.segmentation import _measures
 
     labels, img, work, bg_map = m["labels"], m["img"], m["work"], m["bg_map"]
     px = m["pixel_size_nm"]
@@ -134,17 +135,17 @@ def _classify_regionprops_loop(m):
         cen = np.array([rr.mean(), cc.mean()])
         touches = r0 == 0 or c0 == 0 or r1 == h or c1 == w
         mean_int = float(img[pr0:pr1, pc0:pc1][mk].mean())
-        solidity = min(1.0, area / S._convex_lattice_count(reg.image)) if area > 2 else 1.0
+        solidity = min(1.0, area / _measures._convex_lattice_count(reg.image)) if area > 2 else 1.0
         # the region's own distance transform (padded region image)
         dist = ndi.distance_transform_edt(np.pad(reg.image, 1))
         dmax = float(dist.max())
         hdepth = max(m["core_depth_min_px"], m["core_depth_frac"] * dmax)
-        n_cores = S._h_maxima_count(dist, hdepth)
-        neck = S._neck_ratio(dist, hdepth) if n_cores >= 2 else 1.0
-        star = S._star_defect(np.pad(mk, 1), cen + 1.0, m["star_rays"], 0.5)
+        n_cores = _measures._h_maxima_count(dist, hdepth)
+        neck = _measures._neck_ratio(dist, hdepth) if n_cores >= 2 else 1.0
+        star = _measures._star_defect(np.pad(mk, 1), cen + 1.0, m["star_rays"], 0.5)
         misfit = math.nan
         if m["thickness_model"] is not None:
-            misfit = S._thickness_misfit(
+            misfit = _measures._thickness_misfit(
                 mk, ndi.distance_transform_edt(np.pad(mk, 1))[1:-1, 1:-1],
                 work[pr0:pr1, pc0:pc1], bg_map[pr0:pr1, pc0:pc1], m["thickness_model"])
         near = None
@@ -214,13 +215,13 @@ class _Clock:
 
 def run_stereotwin(image, ps, kappa, kw):
     """segment_lowres (= _prepare, _measure, _finish) + radius_functions, timed by stage."""
-    from stereotwin import segmentation as S
+    from stereotwin.segmentation import _classify, _pipeline
     from stereotwin.radial import radius_functions
 
     clock = _Clock()
-    prep = S._prepare(image, ps, **kw)
+    prep = _pipeline._prepare(image, ps, **kw)
     clock.lap("threshold+label")
-    seg = S._finish(prep, S._measure(**prep["measure"]))
+    seg = _pipeline._finish(prep, _classify._measure(**prep["measure"]))
     clock.lap("classification")
     rs = radius_functions(seg.labels, ids=seg.accepted_ids, kappa=kappa)
     clock.lap("radius")
@@ -229,10 +230,10 @@ def run_stereotwin(image, ps, kappa, kw):
 
 def run_loop(image, ps, kappa, kw):
     """Baseline (a): the same whole-image stages, then per-region loops."""
-    from stereotwin import segmentation as S
+    from stereotwin.segmentation import _pipeline
 
     clock = _Clock()
-    prep = S._prepare(image, ps, **kw)
+    prep = _pipeline._prepare(image, ps, **kw)
     clock.lap("threshold+label")
     recs = _classify_regionprops_loop(prep["measure"])
     clock.lap("classification")

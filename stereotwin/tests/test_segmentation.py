@@ -408,7 +408,7 @@ def test_highres_union_of_balls_sphere_radius():
 
 
 def _reference_records(m):
-    """Per-component measures of ``segmentation._measure``'s inputs, one component at a time.
+    """Per-component measures of ``segmentation._classify._measure``'s inputs, one component at a time.
 
     The definitions (crop = bounding box padded by 1 + gap, the component's own distance
     transform, ``_convex_lattice_count``, ``_h_maxima_count``, ``_star_defect``,
@@ -417,7 +417,7 @@ def _reference_records(m):
     """
     import math
 
-    from stereotwin import segmentation as S
+    from stereotwin.segmentation import _measures
 
     labels = m["labels"]
     h, w = labels.shape
@@ -444,16 +444,16 @@ def _reference_records(m):
         rec = dict(
             area_px=int(rr.size),
             centroid_px=(float(cen[0] + pr0), float(cen[1] + pc0)),
-            solidity=min(1.0, rr.size / S._convex_lattice_count(mk)) if rr.size > 2 else 1.0,
+            solidity=min(1.0, rr.size / _measures._convex_lattice_count(mk)) if rr.size > 2 else 1.0,
             max_distance_px=float(dist.max()),
-            n_cores=S._h_maxima_count(dist, hdepth),
-            neck_ratio=S._neck_ratio(dist, hdepth) if S._h_maxima_count(dist, hdepth) >= 2 else 1.0,
-            star_defect_px=S._star_defect(mp, cen + 1.0, m["star_rays"], 0.5),
+            n_cores=_measures._h_maxima_count(dist, hdepth),
+            neck_ratio=_measures._neck_ratio(dist, hdepth) if _measures._h_maxima_count(dist, hdepth) >= 2 else 1.0,
+            star_defect_px=_measures._star_defect(mp, cen + 1.0, m["star_rays"], 0.5),
             thickness_misfit=math.nan,
             near=False,
         )
         if m["thickness_model"] is not None:
-            rec["thickness_misfit"] = S._thickness_misfit(
+            rec["thickness_misfit"] = _measures._thickness_misfit(
                 mk, dist[1:-1, 1:-1], m["work"][pr0:pr1, pc0:pc1], m["bg_map"][pr0:pr1, pc0:pc1],
                 m["thickness_model"])
         if gap > 0:
@@ -488,7 +488,7 @@ def _assert_matches_reference(records, ref):
 
 
 def _prepared(image, **kw):
-    from stereotwin import segmentation as S
+    from stereotwin.segmentation import _pipeline
 
     args = dict(smoothing_sigma_px=1.0, background_sigma_nm=None, polarity="auto",
                 min_area_nm2=20.0, solidity_min=0.90, core_depth_frac=0.0, core_depth_min_px=0.75,
@@ -497,16 +497,16 @@ def _prepared(image, **kw):
                 local_k_sigma=5.0, touch_k_sigma=3.0, local_background_nm=50.0,
                 thickness_model="auto", thickness_misfit_max=0.185, connectivity=2, fill_holes=True)
     args.update(kw)
-    return S._prepare(image, PX_LR, **args)
+    return _pipeline._prepare(image, PX_LR, **args)
 
 
 def test_vectorised_classification_matches_per_component(drawn, lowres_scene):
-    from stereotwin import segmentation as S
+    from stereotwin.segmentation import _classify
 
     for image, kw in [(drawn[0], dict(min_area_nm2=10.0)), (lowres_scene.image, {}),
                       (lowres_scene.image[:700, :900], dict(edge="local", core_depth_frac=0.2))]:
         prep = _prepared(image, **kw)
-        records = S._measure(**prep["measure"])
+        records = _classify._measure(**prep["measure"])
         _assert_matches_reference(records, _reference_records(prep["measure"]))
         # and the public function returns exactly these records
         seg = segment_lowres(image, PX_LR, **kw)
@@ -515,7 +515,7 @@ def test_vectorised_classification_matches_per_component(drawn, lowres_scene):
 
 def test_vectorised_measures_on_awkward_shapes():
     """Lines, single pixels, diagonals, rings, a C, neighbours 1-2 px apart, border contact."""
-    from stereotwin import segmentation as S
+    from stereotwin.segmentation import _classify
 
     lab = np.zeros((90, 120), dtype=np.int32)
     shapes = []
@@ -545,7 +545,7 @@ def test_vectorised_measures_on_awkward_shapes():
              thickness_misfit_max=0.185, min_area_nm2=0.0, solidity_min=0.9, core_depth_frac=0.0,
              core_depth_min_px=0.75, star_tolerance_px=1.5, star_rays=256, neighbour_gap_px=2.0,
              core_neck_ratio_max=0.7)
-    records = S._measure(**m)
+    records = _classify._measure(**m)
     ref = _reference_records(m)
     _assert_matches_reference(records, ref)
     # the shapes exercise what they are meant to: flat hulls, a star defect, neighbours
@@ -554,11 +554,11 @@ def test_vectorised_measures_on_awkward_shapes():
     assert sum(p.neighbour_gap_px is not None for p in records) >= 2
     # deeper cores (highres setting: h = max(2, 0.2 dmax)) on the same shapes
     m2 = dict(m, core_depth_frac=0.2, core_depth_min_px=2.0, neighbour_gap_px=0.0)
-    _assert_matches_reference(S._measure(**m2), _reference_records(m2))
+    _assert_matches_reference(_classify._measure(**m2), _reference_records(m2))
 
 
 def test_upsample_linear_is_zoom():
-    from stereotwin.segmentation import _upsample_linear
+    from stereotwin.segmentation._threshold import _upsample_linear
 
     rng = np.random.default_rng(5)
     for hb, wb, block, h, w in [(7, 5, 4, 27, 18), (1, 3, 5, 5, 15), (4, 1, 3, 12, 3), (6, 6, 18, 100, 97)]:
@@ -575,7 +575,7 @@ def test_upsample_linear_is_zoom():
 
 def test_neck_ratio_of_two_discs():
     """Two discs of radius R at distance d: saddle / peak = sqrt(1 - d^2 / (4 R^2))."""
-    from stereotwin import segmentation as S
+    from stereotwin.segmentation import _measures
 
     R = 20.0
     yy, xx = np.mgrid[:80, :120].astype(float)
@@ -583,8 +583,8 @@ def test_neck_ratio_of_two_discs():
     for d in (24.0, 30.0, 36.0):
         m = (np.hypot(yy - 40, xx - 60 + d / 2) <= R) | (np.hypot(yy - 40, xx - 60 - d / 2) <= R)
         dist = ndi.distance_transform_edt(np.pad(m, 1))
-        assert S._h_maxima_count(dist, 0.75) == 2
-        ratio = S._neck_ratio(dist, 0.75)
+        assert _measures._h_maxima_count(dist, 0.75) == 2
+        ratio = _measures._neck_ratio(dist, 0.75)
         exact = np.sqrt(1 - d * d / (4 * R * R))
         # the distances are measured to background pixel centres, 0.5-1.5 px beyond the
         # continuous edge, relatively more at the narrower saddle: measured +0.013..+0.049
@@ -592,7 +592,7 @@ def test_neck_ratio_of_two_discs():
         got.append(ratio)
     assert got[0] > got[1] > got[2]
     one = np.hypot(yy - 40, xx - 60) <= R
-    assert S._neck_ratio(ndi.distance_transform_edt(np.pad(one, 1)), 0.75) == 1.0
+    assert _measures._neck_ratio(ndi.distance_transform_edt(np.pad(one, 1)), 0.75) == 1.0
 
 
 @pytest.fixture(scope="module")
