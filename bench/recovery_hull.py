@@ -20,7 +20,9 @@ Prints tables and writes ``bench/out/recovery_hull.json``. Takes a few minutes p
 two shared cores.
 
 Usage: ``python bench/recovery_hull.py [--measured 1000] [--seeds 0 1] [--steps N]
-[--temperature T] [--critic-batchnorm separate|joint] [--ema D]`` (unset: FitConfig defaults)
+[--temperature T] [--critic-batchnorm separate|joint] [--ema D] [--fits both|with|without]
+[--segmentation JSON]`` (unset: FitConfig defaults; ``--fits with`` runs only the fit with the
+discriminator; ``--segmentation '{"edge": "local"}'`` replaces ``RECOVERY_SEGMENTATION``)
 """
 
 from __future__ import annotations
@@ -39,8 +41,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from stereotwin.hull import FitConfig, fit_hull_model  # noqa: E402
 from stereotwin.hull.projection import ProjectionGrid  # noqa: E402
-from stereotwin.hull.recovery import (EVALUATION_DESCRIPTORS, compare_with_truth,  # noqa: E402
-                                      render_measured)
+from stereotwin.hull.recovery import (EVALUATION_DESCRIPTORS, RECOVERY_SEGMENTATION,  # noqa: E402
+                                      compare_with_truth, render_measured)
 from stereotwin.hull.reference import CorrelatedHullField  # noqa: E402
 from stereotwin.hull.rotations import EulerCoefficientRotator  # noqa: E402
 from stereotwin.hull.truth import silhouette_radius  # noqa: E402
@@ -81,6 +83,10 @@ def main(argv=None) -> int:
                     help="default: FitConfig's")
     ap.add_argument("--ema", type=float, default=None, help="ema_decay; default: FitConfig's")
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--fits", default="both", choices=["both", "with", "without"],
+                    help="fits with and/or without the discriminator")
+    ap.add_argument("--segmentation", type=json.loads, default=None,
+                    help="segment_lowres keywords as JSON; default: RECOVERY_SEGMENTATION")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
 
@@ -93,14 +99,16 @@ def main(argv=None) -> int:
 
     t0 = time.perf_counter()
     truth = field.sample_coefficients_nm(args.measured, seed=1)
-    measured, info = render_measured(truth, pixel_size_nm=PIXEL_SIZE_NM, seed=1)
+    seg_kw = RECOVERY_SEGMENTATION if args.segmentation is None else args.segmentation
+    measured, info = render_measured(truth, pixel_size_nm=PIXEL_SIZE_NM, seed=1,
+                                     segmentation=seg_kw)
     out["measured"] = info
     print(f"\nrendered {info['rendered']}, accepted {info['accepted']} ({info['rejected']}) "
           f"in {time.perf_counter() - t0:.0f} s")
 
     rows, details = {}, {}
     for seed in args.seeds:
-        for use_d in (True, False):
+        for use_d in {"both": (True, False), "with": (True,), "without": (False,)}[args.fits]:
             over = {k: v for k, v in (("steps", args.steps), ("softmax_temperature", args.temperature),
                                       ("critic_batchnorm", args.critic_batchnorm),
                                       ("ema_decay", args.ema)) if v is not None}
