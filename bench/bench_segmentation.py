@@ -119,9 +119,6 @@ def _classify_regionprops_loop(m):
     h, w = labels.shape
     gap_px = m["neighbour_gap_px"]
     gap = int(math.ceil(gap_px))
-    if gap > 0:
-        yy, xx = np.mgrid[-gap:gap + 1, -gap:gap + 1]
-        gap_struct = (yy ** 2 + xx ** 2) <= gap_px ** 2
     records = []
     for reg in regionprops(labels):
         pid = reg.label
@@ -148,11 +145,7 @@ def _classify_regionprops_loop(m):
             misfit = _measures._thickness_misfit(
                 mk, ndi.distance_transform_edt(np.pad(mk, 1))[1:-1, 1:-1],
                 work[pr0:pr1, pc0:pc1], bg_map[pr0:pr1, pc0:pc1], m["thickness_model"])
-        near = None
-        if gap > 0:
-            others = lab[ndi.binary_dilation(mk, structure=gap_struct)]
-            if np.any((others != 0) & (others != pid)):
-                near = float(gap_px)
+        near = float(gap_px) if _measures._has_neighbour_within(lab, pid, gap_px) else None
         flags = []
         if touches:
             flags.append("border")

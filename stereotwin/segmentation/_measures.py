@@ -1,7 +1,7 @@
 """Per-component reference measures, on one component's crop.
 
-Convex lattice count (solidity), h-maxima cores, neck ratio, thickness misfit and star
-defect; ``_classify._measure`` computes the same measures for all components at once.
+Convex lattice count (solidity), h-maxima cores, neck ratio, thickness misfit, star
+defect and the neighbour ring; ``_classify._measure`` computes the same measures for all components at once.
 """
 
 from __future__ import annotations
@@ -181,3 +181,16 @@ def _star_defect(mask: np.ndarray, centre: np.ndarray, n_rays: int, step_px: flo
     first_out = np.argmax(~vals, axis=1)  # exists: the ray ends outside the crop
     excess = np.maximum(last_in - first_out + 1, 0) * step_px
     return float(excess.max())
+
+
+def _has_neighbour_within(lab: np.ndarray, pid: int, gap_px: float) -> bool:
+    """Whether another component lies within ``gap_px`` (Euclidean disc) of component ``pid``.
+
+    ``lab`` is a label crop holding the component with a margin of at least ``ceil(gap_px)``.
+    """
+    gap = int(math.ceil(gap_px))
+    if gap <= 0:
+        return False
+    yy, xx = np.mgrid[-gap:gap + 1, -gap:gap + 1]
+    others = lab[ndi.binary_dilation(lab == pid, structure=(yy ** 2 + xx ** 2) <= gap_px ** 2)]
+    return bool(np.any((others != 0) & (others != pid)))

@@ -423,9 +423,6 @@ def _reference_records(m):
     h, w = labels.shape
     gap_px = m["neighbour_gap_px"]
     gap = int(math.ceil(gap_px))
-    if gap > 0:
-        yy, xx = np.mgrid[-gap:gap + 1, -gap:gap + 1]
-        gap_struct = (yy ** 2 + xx ** 2) <= gap_px ** 2
     out = {}
     for k, sl in enumerate(ndi.find_objects(labels)):
         if sl is None:
@@ -441,24 +438,22 @@ def _reference_records(m):
         cen = np.array([rr.mean(), cc.mean()])
         dist = ndi.distance_transform_edt(mp)
         hdepth = max(m["core_depth_min_px"], m["core_depth_frac"] * float(dist.max()))
+        n_cores = _measures._h_maxima_count(dist, hdepth)
         rec = dict(
             area_px=int(rr.size),
             centroid_px=(float(cen[0] + pr0), float(cen[1] + pc0)),
             solidity=min(1.0, rr.size / _measures._convex_lattice_count(mk)) if rr.size > 2 else 1.0,
             max_distance_px=float(dist.max()),
-            n_cores=_measures._h_maxima_count(dist, hdepth),
-            neck_ratio=_measures._neck_ratio(dist, hdepth) if _measures._h_maxima_count(dist, hdepth) >= 2 else 1.0,
+            n_cores=n_cores,
+            neck_ratio=_measures._neck_ratio(dist, hdepth) if n_cores >= 2 else 1.0,
             star_defect_px=_measures._star_defect(mp, cen + 1.0, m["star_rays"], 0.5),
             thickness_misfit=math.nan,
-            near=False,
+            near=_measures._has_neighbour_within(lab, pid, gap_px),
         )
         if m["thickness_model"] is not None:
             rec["thickness_misfit"] = _measures._thickness_misfit(
                 mk, dist[1:-1, 1:-1], m["work"][pr0:pr1, pc0:pc1], m["bg_map"][pr0:pr1, pc0:pc1],
                 m["thickness_model"])
-        if gap > 0:
-            others = lab[ndi.binary_dilation(mk, structure=gap_struct)]
-            rec["near"] = bool(np.any((others != 0) & (others != pid)))
         out[pid] = rec
     return out
 
