@@ -43,6 +43,22 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def wait_ready(base_url: str, proc: subprocess.Popen, *, timeout_s: float = 30.0, log: Path | None = None) -> None:
+    """Poll ``/readyz`` until it answers 200; raise if ``proc`` exits or ``timeout_s`` passes."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            tail = log.read_text()[-3000:] if log is not None and log.exists() else ""
+            raise RuntimeError(f"the service exited before it was ready: {tail}")
+        try:
+            if httpx.get(base_url + "/readyz", timeout=1).status_code == 200:
+                return
+        except httpx.TransportError:
+            pass
+        time.sleep(0.1)
+    raise RuntimeError(f"the service did not become ready in {timeout_s:.0f} s")
+
+
 @dataclass
 class Service:
     """One running API (and its workers) on its own data directory."""
@@ -74,17 +90,7 @@ class Service:
              "--log-level", "warning"],
             cwd=REPO, env=self.env, stdout=self._log("api"), stderr=subprocess.STDOUT,
         )
-        deadline = time.monotonic() + 30
-        while time.monotonic() < deadline:
-            if self.api.poll() is not None:
-                raise RuntimeError(f"API exited: {(self.data_dir / 'api.log').read_text()[-3000:]}")
-            try:
-                if httpx.get(self.base_url + "/readyz", timeout=1).status_code == 200:
-                    return
-            except httpx.TransportError:
-                pass
-            time.sleep(0.1)
-        raise RuntimeError("API did not become ready in 30 s")
+        wait_ready(self.base_url, self.api, log=self.data_dir / "api.log")
 
     def start_worker(self) -> subprocess.Popen:
         proc = subprocess.Popen([sys.executable, "-m", "worker"], cwd=REPO, env=self.env,

@@ -10,7 +10,7 @@ import time
 
 import httpx
 
-from api_tests.conftest import REPO, TEST_ENV, free_port
+from api_tests.conftest import REPO, TEST_ENV, free_port, wait_ready
 from app.core.db import Database
 from app.queue import Queue
 
@@ -22,15 +22,7 @@ def test_serve_runs_api_and_worker_and_stops_gracefully(tmp_path):
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     base = f"http://127.0.0.1:{port}"
     try:
-        deadline = time.monotonic() + 30
-        while True:
-            try:
-                if httpx.get(base + "/readyz", timeout=1).status_code == 200:
-                    break
-            except httpx.TransportError:
-                pass
-            assert time.monotonic() < deadline, "app.serve did not become ready"
-            time.sleep(0.1)
+        wait_ready(base, proc)
         [job_id] = httpx.post(base + "/api/v1/jobs/noop", json={"sleep_s": 60, "progress_steps": 600}).json()["data"]
         deadline = time.monotonic() + 20
         while httpx.get(f"{base}/api/v1/jobs/{job_id}").json()["state"] != "running":
