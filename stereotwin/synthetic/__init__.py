@@ -19,8 +19,9 @@ projected thickness (Beer-Lambert),
 with ``lambda`` the contrast mean free path of the particle material, a carbon
 support film of smooth random thickness ``t_film``, and a slight illumination
 gradient ``g``. The intensity is blurred by a Gaussian point spread and recorded with
-Poisson shot noise at ``I0 = dose_e_per_px`` electrons per pixel. Phase and
-diffraction contrast are not modelled. Because the transmission falls with
+Poisson shot noise at ``I0 = dose_e_per_px`` electrons per pixel. Phase contrast
+(lattice and Fresnel fringes) is the separate ``hrtem`` mode; diffraction contrast
+is not modelled. Because the transmission falls with
 thickness, the thin rim of a particle is faint; a global threshold (the paper's
 Otsu, §2.1) therefore places the outline inside the true edge (READING item 13).
 The generator keeps the true silhouettes so that bias can be measured.
@@ -30,6 +31,8 @@ Modules
 ``render``  projection (voxels, star bodies), bright-field formation, TIFF output
 ``bodies``  ellipsoids, perturbed ellipsoids, unions of balls, random rotations
 ``scene``   many-particle low-resolution scenes with ground truth; high-res images
+``hrtem``   phase-contrast HRTEM of one crystalline particle (lattice fringes, CTF,
+            Fresnel edge) built as a closed union of balls; see docs/synthetic.md
 ``cli``     the ``stereotwin-synth`` command (also ``python -m stereotwin.synthetic``)
 
 See ``docs/synthetic.md`` for usage, the defaults and their reasons.
@@ -42,6 +45,11 @@ from stereotwin.synthetic.bodies import (
     random_rotation,
     star_body_volume_nm3,
     union_of_balls,
+)
+from stereotwin.synthetic.hrtem import (
+    HRTEM_IMAGING,
+    HighResPhaseContrast,
+    render_hrtem_particle,
 )
 from stereotwin.synthetic.render import (
     DEFAULT_IMAGING,
@@ -70,7 +78,9 @@ from stereotwin.synthetic.scene import (
 __all__ = [
     "DEFAULT_IMAGING",
     "HIGHRES_IMAGING",
+    "HRTEM_IMAGING",
     "HighResImage",
+    "HighResPhaseContrast",
     "ParticleTruth",
     "Scene",
     "StarTables",
@@ -84,6 +94,7 @@ __all__ = [
     "read_tiff_pixel_size_nm",
     "render_highres_body",
     "render_highres_particle",
+    "render_hrtem_particle",
     "render_lowres_scene",
     "smooth_random_field",
     "star_body_volume_nm3",

@@ -8,6 +8,8 @@ Examples
         --pixel-size-nm 0.678 --seed 1
     stereotwin-synth highres --out hr.tif --pixel-size-nm 0.102 --radius-nm 1.6 \\
         --n-balls 1000 --seed 1
+    stereotwin-synth hrtem --out particle.tif --truth-out truth.json --r-sphere-nm 1.6 \\
+        --delta-nm 1.0 --hull ellipsoid --dose 1000 --defocus-nm -60 --seed 1
 
 ``lowres`` writes the image, a label TIFF (``--labels-out``, default
 ``<stem>_labels.tif``) and a truth JSON (``--truth-out``, default
@@ -16,6 +18,10 @@ into an ellipsoid (centres uniform in the ellipsoid shrunk by the radius, so the
 union is a rough particle like the paper's sphere model; no forced-bias
 iterations), voxelises it at ``--voxel-size-nm`` and renders it; it writes the image
 and a silhouette TIFF (``--silhouette-out``, default ``<stem>_silhouette.tif``).
+``hrtem`` builds a closed union of balls (``--r-sphere-nm``, ``--delta-nm``) in a
+``--hull`` and renders a phase-contrast HRTEM image of it
+(:func:`stereotwin.synthetic.hrtem.render_hrtem_particle`); it writes the image and the
+truth JSON (``--truth-out``, default ``<stem>_truth.json``).
 Run ``python -m stereotwin.synthetic --help`` without installing the package.
 """
 
@@ -31,6 +37,7 @@ import numpy as np
 
 from stereotwin.errors import StereoTwinError
 from stereotwin.synthetic.bodies import random_rotation, union_of_balls
+from stereotwin.synthetic.hrtem import HRTEM_IMAGING, HULL_KINDS, render_hrtem_particle
 from stereotwin.synthetic.render import DEFAULT_IMAGING, write_label_tiff, write_tiff
 from stereotwin.synthetic.scene import HIGHRES_IMAGING, render_highres_particle, render_lowres_scene
 
@@ -65,7 +72,7 @@ def _imaging(args) -> dict:
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(
         prog="stereotwin-synth",
-        description="Synthetic bright-field TEM images of nanoparticles with ground truth.",
+        description="Synthetic TEM images of nanoparticles with ground truth.",
     )
     sub = ap.add_subparsers(dest="command", required=True)
 
@@ -101,6 +108,44 @@ def build_parser() -> argparse.ArgumentParser:
     hi.add_argument("--padding-nm", type=float, default=10.0)
     hi.add_argument("--seed", type=int, default=0)
     _add_imaging(hi, HIGHRES_IMAGING)
+
+    d = HRTEM_IMAGING
+    ht = sub.add_parser("hrtem", help="one crystalline particle, phase-contrast HRTEM "
+                        "(lattice fringes, CTF, Fresnel edge); see docs/synthetic.md")
+    ht.add_argument("--out", required=True, type=Path, help="image TIFF (float32, ImageJ)")
+    ht.add_argument("--truth-out", type=Path, default=None,
+                    help="truth JSON (default <stem>_truth.json)")
+    ht.add_argument("--silhouette-out", type=Path, default=None,
+                    help="true silhouette TIFF (uint16; not written unless given)")
+    ht.add_argument("--r-sphere-nm", type=float, default=1.6, help="ball radius")
+    ht.add_argument("--delta-nm", type=float, default=1.0, help="closing magnitude")
+    ht.add_argument("--hull", default="ellipsoid", choices=list(HULL_KINDS))
+    ht.add_argument("--size-nm", type=float, default=20.0, help="largest hull extent")
+    ht.add_argument("--semi-axes-nm", type=float, nargs=3, default=None,
+                    help="hull semi-axes (override --size-nm)")
+    ht.add_argument("--n-spheres", type=int, default=None,
+                    help="default round(1.5 * 3 V / (4 pi r^3))")
+    ht.add_argument("--pixel-size-nm", type=float, default=0.102)
+    ht.add_argument("--voxel-size-nm", type=float, default=None, help="default: the pixel size")
+    ht.add_argument("--size", type=int, nargs="+", default=[1024], metavar="N",
+                    help="image size: N (square) or H W")
+    ht.add_argument("--seed", type=int, default=0)
+    g = ht.add_argument_group("imaging (projection approximation, CTF)")
+    g.add_argument("--dose", "--dose-e-per-px", dest="dose", type=float,
+                   default=d["dose_e_per_px"], help="electrons per pixel")
+    g.add_argument("--defocus-nm", type=float, default=d["defocus_nm"],
+                   help="negative = underfocus")
+    g.add_argument("--voltage-kv", type=float, default=d["voltage_kv"])
+    g.add_argument("--cs-mm", type=float, default=d["cs_mm"])
+    g.add_argument("--focus-spread-nm", type=float, default=d["focus_spread_nm"])
+    g.add_argument("--convergence-mrad", type=float, default=d["convergence_mrad"])
+    g.add_argument("--aperture-mrad", type=float, default=d["aperture_mrad"],
+                   help="objective aperture semi-angle (0: none)")
+    g.add_argument("--film-thickness-nm", type=float, default=d["film_thickness_nm"])
+    g.add_argument("--detector-blur-px", type=float, default=d["detector_blur_px"])
+    g.add_argument("--oversample", type=int, default=d["oversample"])
+    g.add_argument("--no-lattice", action="store_true", help="an amorphous particle")
+    g.add_argument("--no-noise", action="store_true", help="no Poisson shot noise")
     return ap
 
 
@@ -145,6 +190,25 @@ def main(argv=None) -> int:
             counts = {k: len(scene.ids_of_kind(k)) for k in ("isolated", "touching", "overlapping", "border")}
             print(json.dumps({"image": str(paths["image"]), "labels": str(paths["labels"]),
                               "truth": str(paths["truth"]), "counts": counts,
+                              "seconds": round(time.perf_counter() - t0, 2)}))
+        elif args.command == "hrtem":
+            size = args.size if len(args.size) == 2 else [args.size[0]] * 2
+            t0 = time.perf_counter()
+            hr = render_hrtem_particle(
+                r_sphere_nm=args.r_sphere_nm, delta_nm=args.delta_nm, hull=args.hull,
+                size_nm=args.size_nm, semi_axes_nm=args.semi_axes_nm,
+                n_spheres=args.n_spheres, pixel_size_nm=args.pixel_size_nm,
+                voxel_size_nm=args.voxel_size_nm, shape_px=tuple(size),
+                dose_e_per_px=args.dose, defocus_nm=args.defocus_nm, seed=args.seed,
+                lattice=not args.no_lattice, noise=not args.no_noise,
+                voltage_kv=args.voltage_kv, cs_mm=args.cs_mm,
+                focus_spread_nm=args.focus_spread_nm, convergence_mrad=args.convergence_mrad,
+                aperture_mrad=args.aperture_mrad, film_thickness_nm=args.film_thickness_nm,
+                detector_blur_px=args.detector_blur_px, oversample=args.oversample,
+            )
+            paths = hr.write(args.out, args.truth_out, silhouette_path=args.silhouette_out)
+            print(json.dumps({**{k: str(v) for k, v in paths.items()},
+                              "shape": list(hr.image.shape), "area_px": hr.truth["area_px"],
                               "seconds": round(time.perf_counter() - t0, 2)}))
         else:
             rng = np.random.default_rng(args.seed)
