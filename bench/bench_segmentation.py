@@ -176,6 +176,89 @@ def _classify_regionprops_loop(m):
     return records
 
 
+def _edge_loop(prep, records):
+    """Baseline edge stage (``edge='thickness'``): the per-particle fit on each crop.
+
+    ``segmentation._edge._edge_fit_one`` on each component's crop (its bounding box grown by
+    the edge margin), in two passes (the second only for components whose background ring
+    is too small, with the ring statistics pooled over all crops), the same offset choice
+    and growth rule (``_choose_offsets``, ``_grow``), then area, centroid, bbox and mean
+    intensity of each grown region (``regionprops``) and the border rule.
+    """
+    import dataclasses
+    from skimage.measure import regionprops
+    from stereotwin.segmentation import _edge
+
+    es = prep.get("edge_stage")
+    labels = prep["labels"]
+    if es is None:
+        return labels, records
+    h, w = labels.shape
+    M = _edge._margin_px(es["max_offset_px"])
+    valid = np.ones((h, w), dtype=bool)
+
+    def crop(a, r0, c0, r1, c1, fill):
+        out = np.full((r1 - r0, c1 - c0), fill, dtype=a.dtype)
+        a0, b0, a1, b1 = max(r0, 0), max(c0, 0), min(r1, h), min(c1, w)
+        out[a0 - r0:a1 - r0, b0 - c0:b1 - c0] = a[a0:a1, b0:b1]
+        return out
+
+    def fit(rec, pooled):
+        r0, c0, r1, c1 = rec.bbox
+        box = (r0 - M, c0 - M, r1 + M, c1 + M)
+        lab = crop(labels, *box, 0)
+        res = _edge._edge_fit_one(lab == rec.id, (lab > 0) & (lab != rec.id), crop(valid, *box, False),
+                                  crop(es["raw"], *box, 1.0), crop(es["bg_map"], *box, 1.0),
+                                  es["model"], es["band_px"], es["max_offset_px"], pooled, extra=True)
+        return res, box
+
+    fits = [fit(rec, (math.nan, math.nan)) for rec in records]
+    rings = [f[0][4]["ring"] for f in fits]
+    pooled = _edge._ring_stats(np.concatenate(rings)) if sum(r.size for r in rings) else (0.0, 0.0)
+    fits = [fit(rec, pooled) if f[0][4]["n_ring"] < _edge.MIN_RING_PX else f
+            for rec, f in zip(records, fits)]
+    off = np.array([f[0][0] for f in fits])
+    se = np.array([f[0][1] for f in fits])
+    slope = np.array([f[0][2] for f in fits])
+    corr = _edge._noise_correlation_area(es["raw"], es["bg_map"], labels)
+    used, unc, fallback = _edge._choose_offsets(off, se * math.sqrt(corr), slope,
+                                                es["max_offset_px"])
+    if fallback.all():
+        unc = np.full(len(records), math.nan)
+    gk, gf, gd, gt = [], [], [], []
+    for k, (res, box) in enumerate(fits):
+        rc = res[4]["grow_rc"]
+        gk.append(np.full(len(rc), k))
+        gf.append((rc[:, 0] + box[0]) * w + rc[:, 1] + box[1])
+        gd.append(res[4]["grow_d"])
+        gt.append(res[4]["grow_tau"])
+    pids = np.array([r.id for r in records], dtype=np.int64)
+    grown, _, _ = _edge._grow(labels, np.concatenate(gk).astype(np.int64),
+                              np.concatenate(gf).astype(np.int64), np.concatenate(gd),
+                              np.concatenate(gt), pids, used)
+    img = es["img"]
+    px = es["pixel_size_nm"]
+    out = []
+    by_id = {reg.label: reg for reg in regionprops(grown)}
+    for k, rec in enumerate(records):
+        reg = by_id[rec.id]
+        rr, cc = reg.coords[:, 0], reg.coords[:, 1]
+        r0, c0, r1, c1 = reg.bbox
+        touches = r0 == 0 or c0 == 0 or r1 == h or c1 == w
+        flags, reason, accepted = rec.flags, rec.reason, rec.accepted
+        if touches and "border" not in flags:
+            flags, reason, accepted = ("border",) + tuple(flags), "border", False
+        a_nm2 = reg.area * px ** 2
+        out.append(dataclasses.replace(
+            rec, accepted=accepted, reason=reason, auto_accepted=accepted, auto_reason=reason,
+            flags=tuple(flags), area_px=int(reg.area), area_nm2=float(a_nm2),
+            equivalent_radius_nm=float(math.sqrt(a_nm2 / math.pi)),
+            centroid_px=(float(rr.mean()), float(cc.mean())), bbox=(int(r0), int(c0), int(r1), int(c1)),
+            touches_border=bool(touches), mean_intensity=float(img[rr, cc].mean()),
+            edge_offset_px=float(used[k]), edge_uncertainty_px=float(unc[k])))
+    return grown, out
+
+
 def _radius_loop(labels, records, kappa):
     """Baseline radius functions: one ``radial.radius_function`` call per accepted region."""
     from skimage.measure import regionprops
@@ -214,8 +297,10 @@ def run_stereotwin(image, ps, kappa, kw):
     clock = _Clock()
     prep = _pipeline._prepare(image, ps, **kw)
     clock.lap("threshold+label")
-    seg = _pipeline._finish(prep, _classify._measure(**prep["measure"]))
+    recs = _classify._measure(**prep["measure"])
     clock.lap("classification")
+    seg = _pipeline._finish(prep, recs)   # edge='thickness': the edge fits and the growth
+    clock.lap("edge")
     rs = radius_functions(seg.labels, ids=seg.accepted_ids, kappa=kappa)
     clock.lap("radius")
     return seg, rs, clock
@@ -230,9 +315,11 @@ def run_loop(image, ps, kappa, kw):
     clock.lap("threshold+label")
     recs = _classify_regionprops_loop(prep["measure"])
     clock.lap("classification")
-    radii = _radius_loop(prep["labels"], recs, kappa)
+    labels, recs = _edge_loop(prep, recs)
+    clock.lap("edge")
+    radii = _radius_loop(labels, recs, kappa)
     clock.lap("radius")
-    return prep["labels"], recs, radii, clock
+    return labels, recs, radii, clock
 
 
 def _compare(seg, rs, lab_b, recs, radii):
@@ -248,7 +335,8 @@ def _compare(seg, rs, lab_b, recs, radii):
     for p, q in zip(seg.particles, recs):
         for f in exact:
             n_exact_diff += getattr(p, f) != getattr(q, f)
-        for f in ("solidity", "thickness_misfit", "mean_intensity"):
+        for f in ("solidity", "thickness_misfit", "mean_intensity", "edge_offset_px",
+                  "edge_uncertainty_px"):
             a, b = getattr(p, f), getattr(q, f)
             if not (math.isnan(a) and math.isnan(b)):
                 worst = max(worst, abs(a - b) / max(abs(b), 1e-300))
@@ -348,10 +436,10 @@ def main(argv=None) -> int:
     row("(a) regionprops per-particle loop, same outputs", T_l, n_acc, f"{T_l / T_o:.1f}x")
     if ps_res is not None:
         s = ps_res["segment_s"]
-        T_seg = ours.wall["threshold+label"] + ours.wall["classification"]
+        T_seg = ours.wall["threshold+label"] + ours.wall["classification"] + ours.wall["edge"]
         row("(b) ParticleSpy segptcls.process (whole image)", s, ps_res["segment_n"],
             f"{s / T_seg:.1f}x")
-        C_seg = ours.cpu["threshold+label"] + ours.cpu["classification"]
+        C_seg = ours.cpu["threshold+label"] + ours.cpu["classification"] + ours.cpu["edge"]
         print(f"    (ratio against StereoTwin's segment_lowres alone, {T_seg:.2f} s; CPU time: "
               f"ParticleSpy {ps_res['segment_cpu_s']:.2f} s, StereoTwin {C_seg:.2f} s, "
               f"ratio {ps_res['segment_cpu_s'] / C_seg:.1f}x)")
@@ -364,14 +452,16 @@ def main(argv=None) -> int:
     print()
     print(f"{'breakdown (s)':<30}{'StereoTwin':>11}{'(a) loop':>10}{'ratio':>7}"
           f"{'| CPU: ours':>12}{'(a)':>7}{'ratio':>7}")
-    for k in ("threshold+label", "classification", "radius"):
-        print(f"  {k:<28}{ours.wall[k]:>11.2f}{loop.wall[k]:>10.2f}{loop.wall[k] / ours.wall[k]:>6.1f}x"
-              f"{ours.cpu[k]:>12.2f}{loop.cpu[k]:>7.2f}{loop.cpu[k] / ours.cpu[k]:>6.1f}x")
+    for k in ("threshold+label", "classification", "edge", "radius"):
+        print(f"  {k:<28}{ours.wall[k]:>11.2f}{loop.wall[k]:>10.2f}"
+              f"{loop.wall[k] / max(ours.wall[k], 1e-9):>6.1f}x"
+              f"{ours.cpu[k]:>12.2f}{loop.cpu[k]:>7.2f}{loop.cpu[k] / max(ours.cpu[k], 1e-9):>6.1f}x")
     Co, Cl = total(ours.cpu), total(loop.cpu)
     print(f"  {'total':<28}{T_o:>11.2f}{T_l:>10.2f}{T_l / T_o:>6.1f}x{Co:>12.2f}{Cl:>7.2f}{Cl / Co:>6.1f}x")
     print("threshold+label = the same code for both (smoothing, Otsu, polarity, local background,")
     print("holes, labels, touching test); classification = solidity, distance-transform cores,")
-    print("star shape, neighbour ring, thickness fit, records; radius = kappa "
+    print("star shape, neighbour ring, thickness fit, records; edge = the thickness-edge fits")
+    print(f"and growth (edge={kw['edge']!r}); radius = kappa "
           f"{args.kappa} radius functions of the {n_acc} accepted particles. CPU = process time.")
     print("all runs, total wall s (CPU s): StereoTwin "
           + ", ".join(f"{total(c.wall):.2f} ({total(c.cpu):.2f})" for c in ours_runs)

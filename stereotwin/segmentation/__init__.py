@@ -6,10 +6,12 @@ automatically, say why each particle was rejected and let a person override ever
 (READING.md item 11). This module does both:
 
 1. optional background flattening, then Gaussian smoothing;
-2. Otsu's threshold (§2.1; the default edge) or an edge-accurate threshold (``edge='local'``);
+2. Otsu's threshold (§2.1) or a local-background threshold (``edge='local'``);
 3. automatic polarity (bright field: particles darker than the background);
 4. holes filled, connected components (``skimage.measure.label``);
-5. one :class:`ParticleRecord` per component, accepted or rejected with a reason.
+5. one :class:`ParticleRecord` per component, accepted or rejected with a reason;
+6. with ``edge='thickness'`` (the default), each classified Otsu component grown to its
+   thickness edge (``_edge``).
 
 Choices where the paper is silent (each one a parameter):
 
@@ -60,8 +62,17 @@ Choices where the paper is silent (each one a parameter):
   background noise; the level is a normalised Gaussian convolution (scale
   ``local_background_nm``) of pixels well away from the Otsu phase, the noise 1.4826 x MAD of
   the residual. The level of the edge depends on blur and noise: k = 5 is within 0.6 px of
-  the true edge for doses 300-3000 e/px and blur 0.3-1 nm (docs/segmentation.md). The
-  default stays Otsu, as in the paper.
+  the true edge for doses 300-3000 e/px and blur 0.3-1 nm (docs/segmentation.md), but its
+  area bias swings with blur and dose (-4 % to +8 %). The default ``edge='thickness'``
+  reads the edge from the thickness profile: in mass-thickness contrast ``t = -ln(I/I_bg)``
+  and ``t^2`` of a smooth body is linear in the distance to its silhouette near the rim;
+  per component, ``t^2`` is fitted against the signed distance from the Otsu edge in a
+  band (1 px outside to 4 px inside) and the line's zero is the edge, a sub-pixel offset
+  with its standard error (``edge_offset_px``, ``edge_uncertainty_px``). The Otsu
+  components are classified first (the decisions are Otsu's), then grown by their offsets
+  (nearest particle only, one-pixel gap). Areas: median within 2 % of the true silhouettes
+  over doses 300-3000 e/px, blur 0.3-1 nm, film textures and convex to bumpy bodies.
+  ``edge='otsu'`` is the paper's preset.
 - **Polarity symmetry**: a bright-particle image is negated and thresholded in the same
   "dark particle" orientation, so an inverted image gives the same components.
 

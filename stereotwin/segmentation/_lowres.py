@@ -21,7 +21,9 @@ def segment_lowres(
     star_tolerance_px: float = 1.5,
     star_rays: int = 256,
     neighbour_gap_px: float = 2.0,
-    edge: str = "otsu",
+    edge: str = "thickness",
+    edge_band_px: tuple[float, float] = (-1.0, 4.0),
+    edge_max_offset_px: float = 6.0,
     local_k_sigma: float = 5.0,
     touch_k_sigma: float = 3.0,
     local_background_nm: float = 50.0,
@@ -64,8 +66,19 @@ def segment_lowres(
         Number of rays of the star-shape check.
     neighbour_gap_px : float
         A component with another one closer than this (px) is an agglomerate (0 = off).
-    edge : {'otsu', 'local'}
-        ``'otsu'`` (paper, default) or the edge-accurate local threshold (see module doc).
+    edge : {'thickness', 'otsu', 'local'}
+        ``'thickness'`` (default): the Otsu components are classified, then each is grown to
+        where its fitted squared projected thickness reaches zero (per-particle sub-pixel
+        offset with its standard error, ``ParticleRecord.edge_offset_px`` /
+        ``edge_uncertainty_px``; areas within ~2 % of the true silhouettes on the
+        generator, docs/segmentation.md). ``'otsu'``: the paper's global Otsu edge (about
+        2 px inside, areas ~18 % small). ``'local'``: a local-background threshold.
+    edge_band_px : (lo, hi)
+        ``edge='thickness'``: band of signed distance from the Otsu edge (px, positive
+        inside) whose pixels are fitted (``t^2`` linear in the distance).
+    edge_max_offset_px : float
+        ``edge='thickness'``: largest outward offset (px); a fit beyond it falls back to the
+        median offset of the other particles (listed in ``parameters['warnings']``).
     local_k_sigma : float
         ``edge='local'``: the edge is where the image departs from the local background
         by ``local_k_sigma`` times the background noise (of the smoothed image).
@@ -106,6 +119,7 @@ def segment_lowres(
         core_depth_min_px=core_depth_min_px, core_neck_ratio_max=core_neck_ratio_max,
         star_tolerance_px=star_tolerance_px,
         star_rays=star_rays, neighbour_gap_px=neighbour_gap_px, edge=edge,
+        edge_band_px=edge_band_px, edge_max_offset_px=edge_max_offset_px,
         local_k_sigma=local_k_sigma, touch_k_sigma=touch_k_sigma,
         local_background_nm=local_background_nm, thickness_model=thickness_model,
         thickness_misfit_max=thickness_misfit_max, connectivity=connectivity,

@@ -11,6 +11,7 @@ from scipy import ndimage as ndi
 from ..errors import ParameterError
 from ..jsonable import to_jsonable
 from ._classify import _measure
+from ._edge import _apply_thickness_edge
 from ._records import ParticleRecord, Segmentation
 from ._threshold import (
     _background_model,
@@ -31,9 +32,22 @@ def _segment(image, pixel_size_nm, **parameters) -> Segmentation:
 
 
 def _finish(prep: dict, particles: list[ParticleRecord]) -> Segmentation:
-    """The Segmentation of prepared labels and their classified records."""
+    """The Segmentation of prepared labels and their classified records.
+
+    With ``edge='thickness'`` the classified threshold components are grown to their
+    thickness edges here (:func:`._edge._apply_thickness_edge`), after the decisions.
+    """
+    labels = prep["labels"]
+    if prep.get("edge_stage") is not None:
+        labels, particles, info = _apply_thickness_edge(labels, particles, **prep["edge_stage"])
+        params = dict(prep["params"])
+        warnings = list(params.get("warnings", [])) + info.pop("warnings")
+        params.update(info)
+        if warnings:
+            params["warnings"] = warnings
+        prep = dict(prep, params=params)
     return Segmentation(
-        labels=prep["labels"],
+        labels=labels,
         particles=particles,
         pixel_size_nm=prep["pixel_size_nm"],
         threshold=prep["threshold"],
@@ -46,10 +60,12 @@ def _prepare(image, pixel_size_nm, *, smoothing_sigma_px, background_sigma_nm, p
              min_area_nm2, solidity_min, core_depth_frac, core_depth_min_px, star_tolerance_px,
              star_rays, neighbour_gap_px, edge, local_k_sigma, touch_k_sigma,
              local_background_nm, thickness_model, thickness_misfit_max, connectivity,
-             fill_holes, core_neck_ratio_max=None) -> dict:
+             fill_holes, core_neck_ratio_max=None, edge_band_px=(-1.0, 4.0),
+             edge_max_offset_px=6.0) -> dict:
     """Validation and the whole-image stages: smoothing, threshold, polarity, local background,
     edge, holes, labels and the touching test. Returns the labels, threshold, polarity,
-    parameters and the keyword arguments of :func:`_measure` (the per-component stage).
+    parameters, the keyword arguments of :func:`_measure` (the per-component stage) and, for
+    ``edge='thickness'``, those of the edge stage that :func:`_finish` runs (``edge_stage``).
     """
     img = _check_image(image)
     pixel_size_nm = _positive("pixel_size_nm", pixel_size_nm)
@@ -81,8 +97,15 @@ def _prepare(image, pixel_size_nm, *, smoothing_sigma_px, background_sigma_nm, p
     thickness_misfit_max = _positive("thickness_misfit_max", thickness_misfit_max, allow_none=True)
     if polarity not in ("auto", "dark", "bright"):
         raise ParameterError(f"polarity must be 'auto', 'dark' or 'bright', got {polarity!r}")
-    if edge not in ("otsu", "local"):
-        raise ParameterError(f"edge must be 'otsu' or 'local', got {edge!r}")
+    if edge not in ("thickness", "otsu", "local"):
+        raise ParameterError(f"edge must be 'thickness', 'otsu' or 'local', got {edge!r}")
+    try:
+        band = tuple(float(v) for v in edge_band_px)
+    except (TypeError, ValueError):
+        raise ParameterError(f"edge_band_px must be a pair (lo, hi) of numbers, got {edge_band_px!r}")
+    if len(band) != 2 or not all(math.isfinite(v) for v in band) or not band[0] + 2.0 <= band[1]:
+        raise ParameterError(f"edge_band_px must be (lo, hi) with lo + 2 <= hi, got {edge_band_px!r}")
+    edge_max_offset_px = _positive("edge_max_offset_px", edge_max_offset_px)
     if connectivity not in (1, 2):
         raise ParameterError(f"connectivity must be 1 (4-neighbours) or 2 (8-neighbours), got {connectivity!r}")
 
@@ -99,6 +122,8 @@ def _prepare(image, pixel_size_nm, *, smoothing_sigma_px, background_sigma_nm, p
         star_rays=int(star_rays),
         neighbour_gap_px=neighbour_gap_px,
         edge=edge,
+        edge_band_px=list(band),
+        edge_max_offset_px=edge_max_offset_px,
         local_k_sigma=local_k_sigma,
         local_background_nm=local_background_nm,
         touch_k_sigma=touch_k_sigma,
@@ -114,6 +139,7 @@ def _prepare(image, pixel_size_nm, *, smoothing_sigma_px, background_sigma_nm, p
     if background_sigma_nm is not None:
         work, info = _flatten_background(work, background_sigma_nm / pixel_size_nm)
         params["flatten_block_px"] = info["background_block_px"]
+    work_unsmoothed = work
     if smoothing_sigma_px > 0:
         work = ndi.gaussian_filter(work, smoothing_sigma_px, mode="nearest")
     t_otsu = _otsu(work)
@@ -127,6 +153,10 @@ def _prepare(image, pixel_size_nm, *, smoothing_sigma_px, background_sigma_nm, p
     # work in "dark particle" orientation: a bright-particle image is negated and its Otsu
     # threshold recomputed there, so an inverted image gives the same segmentation
     sign = 1.0 if pol == "dark" else -1.0
+    raw = None
+    if edge == "thickness":  # the unsmoothed grey values, particles dark, for the edge fit
+        raw = img if background_sigma_nm is None else work_unsmoothed
+        raw = raw if sign > 0 else -raw
     if sign < 0:
         work = -work
         t_otsu = _otsu(work)
@@ -177,9 +207,17 @@ def _prepare(image, pixel_size_nm, *, smoothing_sigma_px, background_sigma_nm, p
         n_touch[len_of == 0] = 0
     else:
         n_touch = np.zeros(n, dtype=np.int64)
+    auto_model = "beer_lambert" if (pol == "dark" and float(bg_map.min()) > 0) else "linear"
     if thickness_model == "auto":
-        thickness_model = "beer_lambert" if (pol == "dark" and float(bg_map.min()) > 0) else "linear"
+        thickness_model = auto_model
     params["thickness_model_used"] = thickness_model
+    edge_stage = None
+    if edge == "thickness":
+        edge_model = thickness_model or auto_model
+        params["edge_thickness_model"] = edge_model
+        edge_stage = dict(raw=raw, bg_map=bg_map, model=edge_model, band_px=band,
+                          max_offset_px=edge_max_offset_px, img=img,
+                          pixel_size_nm=pixel_size_nm)
     measure = dict(
         labels=labels, img=img, pixel_size_nm=pixel_size_nm, params=params, n_touch=n_touch,
         work=work, bg_map=bg_map, thickness_model=thickness_model,
@@ -190,4 +228,4 @@ def _prepare(image, pixel_size_nm, *, smoothing_sigma_px, background_sigma_nm, p
         core_neck_ratio_max=core_neck_ratio_max,
     )
     return dict(labels=labels, pixel_size_nm=pixel_size_nm, threshold=float(threshold),
-                polarity=pol, params=params, measure=measure)
+                polarity=pol, params=params, measure=measure, edge_stage=edge_stage)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 from typing import Any, Mapping
 
@@ -81,6 +82,15 @@ class ParticleRecord:
         of the saddle through which the core joins a higher one) / (the core's own peak
         distance), see :func:`_neck_ratio`; 1.0 for one core. Low (< 0.5) at the neck of two
         touching particles, 0.8-0.95 along one elongated particle.
+    edge_offset_px : float
+        ``edge='thickness'``: how far (px, outwards) the particle's edge was moved from the
+        threshold edge to where its fitted squared thickness reaches zero; 0 for the
+        threshold edges. Area, centroid, bbox, border contact and mean intensity are those
+        of the grown mask; the other measures, and the decision, of the threshold component.
+    edge_uncertainty_px : float
+        Standard error (px) of that offset from the fit's residuals, scaled by the square
+        root of the image noise's correlation area (``nan`` for the threshold edges); for a particle without a usable fit, which gets the median offset,
+        the spread (1.4826 MAD) of the fitted offsets.
     """
 
     id: int
@@ -106,6 +116,8 @@ class ParticleRecord:
     thickness_misfit: float
     mean_intensity: float
     neck_ratio: float = 1.0
+    edge_offset_px: float = 0.0
+    edge_uncertainty_px: float = math.nan
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready dict (plain Python numbers, lists for tuples, ``None`` for inf)."""
@@ -129,7 +141,8 @@ class Segmentation:
         Pixel size in nm.
     threshold : float
         Grey-level threshold that defines the edge (Otsu's, or the local one), on the
-        flattened, smoothed image.
+        flattened, smoothed image; for ``edge='thickness'`` Otsu's, the edge the particles
+        were grown from (by ``ParticleRecord.edge_offset_px``).
     polarity : {'dark', 'bright'}
         ``'dark'``: particles darker than the background (bright field).
     parameters : dict

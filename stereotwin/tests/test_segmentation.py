@@ -134,12 +134,19 @@ def test_records_json_ready(drawn):
 
 
 def test_polarity_inverted_gives_same_particles(drawn):
-    img, _, seg = drawn
+    img, _, seg_default = drawn
+    # the Otsu edge (the default before 2026-12-17) gives identical labels; the thickness
+    # edge reads the inverted image's thickness linearly (not Beer-Lambert), so its grown
+    # masks differ slightly, but its components and decisions are the same
+    seg = segment_lowres(img, PX_LR, min_area_nm2=10.0, edge="otsu")
     inv = img.max() + img.min() - img  # dark field: particles bright
-    seg_inv = segment_lowres(inv, PX_LR, min_area_nm2=10.0)
+    seg_inv = segment_lowres(inv, PX_LR, min_area_nm2=10.0, edge="otsu")
     assert seg_inv.polarity == "bright"
     np.testing.assert_array_equal(seg_inv.labels, seg.labels)
     assert [p.reason for p in seg_inv.particles] == [p.reason for p in seg.particles]
+    thick_inv = segment_lowres(inv, PX_LR, min_area_nm2=10.0)
+    assert [p.reason for p in thick_inv.particles] == [p.reason for p in seg_default.particles]
+    assert ((thick_inv.labels > 0) == (seg_default.labels > 0)).mean() > 0.99
     # forcing the wrong polarity segments the background instead
     wrong = segment_lowres(img, PX_LR, polarity="bright", min_area_nm2=10.0)
     assert wrong.polarity == "bright" and not np.array_equal(wrong.labels > 0, seg.labels > 0)
@@ -388,7 +395,7 @@ def test_highres_union_of_balls_sphere_radius():
         assert seg.main_id is not None and mask.sum() == seg.record(seg.main_id).area_px
         area_local.append(mask.sum() / sil)
         r_local.append(analyse_outline(mask, 0.102).r_sphere_nm)
-        mask_o, _ = segment_highres(hr.image, 0.102)
+        mask_o, _ = segment_highres(hr.image, 0.102, edge="otsu")
         area_otsu.append(mask_o.sum() / sil)
         r_otsu.append(analyse_outline(mask_o, 0.102).r_sphere_nm)
         if seed == 0:
@@ -503,8 +510,9 @@ def test_vectorised_classification_matches_per_component(drawn, lowres_scene):
         prep = _prepared(image, **kw)
         records = _classify._measure(**prep["measure"])
         _assert_matches_reference(records, _reference_records(prep["measure"]))
-        # and the public function returns exactly these records
-        seg = segment_lowres(image, PX_LR, **kw)
+        # and the public function returns exactly these records (with the edge of _prepared:
+        # the default thickness edge grows the masks after this stage, see test_lr_edge.py)
+        seg = segment_lowres(image, PX_LR, **{"edge": "otsu", **kw})
         assert seg.to_records() == [p.to_dict() for p in records]
 
 
