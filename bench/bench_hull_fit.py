@@ -9,7 +9,10 @@ generator step, kappa = 16):
   evaluated from scratch with SciPy at the rotated grid directions of every hull in every
   step, ``nn.Conv1d(padding_mode='circular')`` / ``nn.BatchNorm1d`` / ``torch.softmax``, and
   the critic's 10 mini-batches as 20 separate forward passes;
-* the wall time of a default fit (``FitConfig()``: 6,000 steps; with the faster thread count).
+* the wall time of a default fit (``FitConfig()``: 6,000 steps; with the faster thread count);
+* the cost of what a fit adds after its steps: recomputing the averaged generator's
+  BatchNorm statistics (``bn_recompute_batches`` passes of ``batch_size``) and judging one
+  selection candidate (``select_snapshots``: true projections of ``select_n_model`` hulls).
 
 The machine is shared: the load average is printed with every number; re-run when it is
 quiet. Results also go to ``bench/out/bench_hull_fit.json``.
@@ -39,6 +42,8 @@ from stereotwin.hull.harmonics import LM, N_COEFFS  # noqa: E402
 from stereotwin.hull.losses import DESCRIPTOR_LOSSES, loss_roughness, sorted_mean_abs_difference  # noqa: E402
 from stereotwin.hull.reference import CorrelatedHullField  # noqa: E402
 from stereotwin.hull.rotations import random_rotations, rotate_directions  # noqa: E402
+from stereotwin.hull.selection import (SelectionReference, recompute_batchnorm_statistics,  # noqa: E402
+                                       selection_distance)
 from stereotwin.hull.truth import true_projection_radius_functions  # noqa: E402
 from stereotwin.radial import RadialSet  # noqa: E402
 
@@ -160,6 +165,20 @@ class ReferenceLoop:
         self.opt_d.step()
 
 
+def extras_s(measured) -> dict:
+    """Seconds of one BatchNorm recomputation and one selection candidate (defaults)."""
+    cfg = FitConfig(device="cpu")
+    fit = _Fit(measured, cfg, torch.device("cpu"))
+    state = fit.gen.state_dict()
+    t0 = time.perf_counter()
+    recompute_batchnorm_statistics(state, n_batches=cfg.bn_recompute_batches,
+                                   batch_size=cfg.batch_size, seed=0)
+    t1 = time.perf_counter()
+    ref = SelectionReference(measured, np.arange(min(200, len(measured))))
+    selection_distance(state, ref, n_model=cfg.select_n_model)
+    return {"bn_recompute_s": t1 - t0, "selection_candidate_s": time.perf_counter() - t1}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=200, help="timed generator steps per setting")
@@ -188,6 +207,10 @@ def main(argv=None) -> int:
         print(f"speed-up over the reference loop (1 thread): {ratio:.1f}x")
         results["speedup_vs_reference"] = ratio
     results["steps_per_s"] = {k: v for k, (v, _) in rates.items()}
+    torch.set_num_threads(1)
+    results["extras"] = {**extras_s(measured), "load": load()}
+    print("BatchNorm recomputation {bn_recompute_s:.2f} s, one selection candidate "
+          "{selection_candidate_s:.2f} s (load {load:.2f})".format(**results["extras"]))
     if not args.no_default_fit:
         best = max((1, 2), key=lambda t: rates[f"cpu_{t}t"][0])
         cfg = FitConfig(num_threads=best)

@@ -21,8 +21,12 @@ two shared cores.
 
 Usage: ``python bench/recovery_hull.py [--measured 1000] [--seeds 0 1] [--steps N]
 [--temperature T] [--critic-batchnorm separate|joint] [--ema D] [--fits both|with|without]
-[--segmentation JSON]`` (unset: FitConfig defaults; ``--fits with`` runs only the fit with the
-discriminator; ``--segmentation '{"edge": "local"}'`` replaces ``RECOVERY_SEGMENTATION``)
+[--segmentation JSON] [--batch-size B] [--bn-recompute N] [--select] [--holdout F]
+[--select-every K]`` (unset: FitConfig defaults; ``--fits with`` runs only the fit with the
+discriminator; ``--segmentation '{"edge": "local"}'`` replaces ``RECOVERY_SEGMENTATION``;
+``--select``: ``select_snapshots=True``, the chosen snapshot and the distances of every
+candidate are printed, and with several seeds the seed that :func:`select_best` picks on the
+held-out particles, never on the truth)
 """
 
 from __future__ import annotations
@@ -45,6 +49,7 @@ from stereotwin.hull.recovery import (EVALUATION_DESCRIPTORS, RECOVERY_SEGMENTAT
                                       compare_with_truth, render_measured)
 from stereotwin.hull.reference import CorrelatedHullField  # noqa: E402
 from stereotwin.hull.rotations import EulerCoefficientRotator  # noqa: E402
+from stereotwin.hull.selection import select_best  # noqa: E402
 from stereotwin.hull.truth import silhouette_radius  # noqa: E402
 
 PIXEL_SIZE_NM = 0.678
@@ -87,6 +92,12 @@ def main(argv=None) -> int:
                     help="fits with and/or without the discriminator")
     ap.add_argument("--segmentation", type=json.loads, default=None,
                     help="segment_lowres keywords as JSON; default: RECOVERY_SEGMENTATION")
+    ap.add_argument("--batch-size", type=int, default=None, help="default: FitConfig's")
+    ap.add_argument("--bn-recompute", type=int, default=None,
+                    help="bn_recompute_batches; default: FitConfig's")
+    ap.add_argument("--select", action="store_true", help="select_snapshots=True")
+    ap.add_argument("--holdout", type=float, default=None, help="holdout_fraction")
+    ap.add_argument("--select-every", type=int, default=None, help="select_every")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
 
@@ -106,12 +117,16 @@ def main(argv=None) -> int:
     print(f"\nrendered {info['rendered']}, accepted {info['accepted']} ({info['rejected']}) "
           f"in {time.perf_counter() - t0:.0f} s")
 
-    rows, details = {}, {}
+    rows, details, models = {}, {}, {}
     for seed in args.seeds:
         for use_d in {"both": (True, False), "with": (True,), "without": (False,)}[args.fits]:
             over = {k: v for k, v in (("steps", args.steps), ("softmax_temperature", args.temperature),
                                       ("critic_batchnorm", args.critic_batchnorm),
-                                      ("ema_decay", args.ema)) if v is not None}
+                                      ("ema_decay", args.ema), ("batch_size", args.batch_size),
+                                      ("bn_recompute_batches", args.bn_recompute),
+                                      ("select_snapshots", args.select or None),
+                                      ("holdout_fraction", args.holdout),
+                                      ("select_every", args.select_every)) if v is not None}
             cfg = FitConfig(seed=seed, use_discriminator=use_d, **over)
             t1 = time.perf_counter()
             model = fit_hull_model(measured, cfg)
@@ -120,9 +135,28 @@ def main(argv=None) -> int:
                                      pixel_size_nm=PIXEL_SIZE_NM)
             name = f"seed {seed} {'l1-l5 (with D)' if use_d else 'l1-l3+l5 (no D)'}"
             rows[name] = res["ks"]
-            details[name] = {**res, "fit_s": fit_s, "config": cfg.to_dict()}
+            details[name] = {**res, "fit_s": fit_s, "config": cfg.to_dict(),
+                             "selection": model.provenance.get("selection")}
+            models.setdefault(use_d, []).append((name, model))
             print(f"{name}: fit {fit_s:.0f} s, KS {json.dumps({k: round(v, 3) for k, v in res['ks'].items()})}",
                   flush=True)
+            sel = model.provenance.get("selection")
+            if sel is not None:
+                print(f"  selection on {sel['n_reference']} held-out particles: chosen step "
+                      f"{sel['chosen_step']} (distance {sel['chosen_distance']:.3f}; last step "
+                      f"{sel['last_step_distance']:.3f}); candidates "
+                      + ", ".join(f"{c['step']}: {c['distance']:.3f}" for c in sel["candidates"]),
+                      flush=True)
+    if args.select:
+        for use_d, named in models.items():
+            if len(named) > 1:
+                best, dist = select_best([m for _, m in named])
+                chosen = next(n for n, m in named if m is best)
+                out.setdefault("seed_selection", {})[str(use_d)] = {
+                    "chosen": chosen, "distances": dict(zip([n for n, _ in named], dist))}
+                print(f"seed selection (held-out distance, not the truth): {chosen} "
+                      f"(distances {', '.join(f'{d:.3f}' for d in dist)}); its KS "
+                      f"{json.dumps({k: round(v, 3) for k, v in rows[chosen].items()})}")
     out["fits"] = details
     out["load_end"] = os.getloadavg()[0]
     print(f"\nKS statistics, {args.eval} fitted vs {args.eval} held-out truth hulls "

@@ -10,6 +10,8 @@ Imports torch. Modules by topic:
 * :mod:`.losses`     ``l1..l5`` (``eq:loss``) and the critic objective
 * :mod:`.fit`        :func:`fit_hull_model`, :class:`FitConfig`, checkpoints and resume
 * :mod:`.model`      :class:`HullModel`, the fitted artefact
+* :mod:`.selection`  BatchNorm statistics of the averaged generator, fit selection on
+  held-out measured particles
 * :mod:`.truth`      true projections (rasterised silhouettes, READING item 6)
 * :mod:`.reference`  a known correlated random field of hulls for recovery tests
 * :mod:`.recovery`   the recovery experiment (render, segment, fit, compare)
@@ -26,6 +28,7 @@ from .model import HullModel
 from .networks import Discriminator, Generator, count_trainable_parameters
 from .projection import ProjectionGrid, soft_maximum
 from .rotations import CoefficientRotator, EulerCoefficientRotator, random_rotations
+from .selection import select_best
 from .truth import silhouette_radius, true_projection_radius_functions
 
 __all__ = [
@@ -33,6 +36,7 @@ __all__ = [
     "FitConfig", "FitProgress", "Generator", "HullModel", "LM", "L_MAX", "N_COEFFS",
     "ProjectionGrid", "SphereQuadrature", "ball_coefficients", "count_trainable_parameters",
     "enclosed_volume", "fit_hull_model", "negative_radius_fraction", "radius_from_coefficients",
-    "random_rotations", "real_sph_harm", "sh_index", "silhouette_radius", "soft_maximum",
+    "random_rotations", "real_sph_harm", "select_best", "sh_index", "silhouette_radius",
+    "soft_maximum",
     "true_projection_radius_functions",
 ]

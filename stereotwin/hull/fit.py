@@ -24,7 +24,9 @@ Choices where the paper is silent (each a :class:`FitConfig` field)
   mode, whose running statistics come from those mixed batches) or ``'separate'`` (batches
   all-measured or all-simulated, D in train mode throughout, also for the generator's
   ``l4``). READING item 15 found the separate form weak; measured in docs/hull.md
-  (elongation KS 0.22 / 0.12 joint vs 0.20 / 0.36 separate over two seeds).
+  (elongation KS 0.22 / 0.12 joint vs 0.20 / 0.36 separate over two seeds). The eval-mode
+  critic's running statistics are updated once per mini-batch, as separate passes would
+  (:class:`.networks.GroupedBatchNorm1d`; docs/hull.md compares once per step).
 * **Softmax temperature** ``softmax_temperature`` (LR px): 1.0 is the printed ``def.sof.max``;
   see :mod:`.projection` and docs/hull.md for its bias.
 * **Step count** ``steps``: the paper gives none (READING item 12). Default 6,000, chosen by
@@ -32,9 +34,17 @@ Choices where the paper is silent (each a :class:`FitConfig` field)
   BatchNorm and the moving average the elongation of the projections keeps improving
   (KS 0.34, 0.23, 0.14, 0.11, 0.07 at 2,000..6,000 steps), ~2.5 min on one CPU core.
 * **Moving average** ``ema_decay`` (default 0.995; 0 is the paper's last generator): the
-  artefact holds an exponential moving average of the generator (parameters and BatchNorm
-  buffers). Snapshots at lr 0.01 scatter by up to 10 % in projected area between steps
-  1,000 apart; the average removes that (docs/hull.md).
+  artefact holds an exponential moving average of the generator's weights. Snapshots at
+  lr 0.01 scatter by up to 10 % in projected area between steps 1,000 apart; the average
+  removes that (docs/hull.md). Its BatchNorm running statistics are *recomputed* for the
+  averaged weights (``bn_recompute_batches``, :mod:`.selection`): an average of past
+  networks' statistics is not the statistics of the averaged network (docs/hull.md).
+* **Fit selection** (``select_snapshots``, off by default, docs/hull.md): a fixed
+  ``holdout_fraction`` of the measured particles is kept out of the fit; every
+  ``select_every`` steps of the second half (and at the last step) the model is judged by
+  the critic-free descriptor distance to them (:mod:`.selection`) and the closest
+  snapshot is returned; fits of several seeds compare by :func:`.selection.select_best`.
+  The candidates' states live in the checkpoint, so a resumed fit chooses the same.
 * **Descriptor distance** reported with the progress: the mean over ``j = 1..3`` of
   ``l_j / mean(d_j(M))``, a dimensionless relative quantile distance of the current batch.
 * **Negative radii**: the share of the ``kappa x 9`` grid radii ``<= 0`` of the current
@@ -65,6 +75,8 @@ import numpy as np
 import torch
 
 from stereotwin.errors import ParameterError, StereoTwinError
+from stereotwin.config import FIT_DEFAULTS as _DEFAULTS
+from stereotwin.config import FIT_KAPPA_MULTIPLE
 
 from .harmonics import N_COEFFS
 from .losses import (DESCRIPTOR_LOSSES, critic_objective, loss_roughness,
@@ -72,6 +84,9 @@ from .losses import (DESCRIPTOR_LOSSES, critic_objective, loss_roughness,
 from .networks import DEFAULT_DISCRIMINATOR_CHANNELS, Discriminator, Generator
 from .projection import ProjectionGrid
 from .rotations import EulerCoefficientRotator
+from .selection import (SELECTION_DESCRIPTORS, SELECTION_KAPPA, SelectionReference,
+                        holdout_split, recompute_batchnorm_statistics, selection_distance,
+                        subset_rows)
 
 __all__ = ["FitConfig", "FitProgress", "FitCancelled", "CheckpointMismatchError",
            "fit_hull_model", "measured_data_hash", "code_version"]
@@ -148,40 +163,67 @@ class FitConfig:
         buffers, ``ema = d ema + (1 - d) current`` after every step (decay ramped up as
         ``min(d, (1 + t) / (10 + t))``), which removes the step-to-step noise of lr 0.01
         (READING item 15; measured in docs/hull.md).
+    bn_recompute_batches : int
+        When the model is a moving average (``ema_decay > 0``): its BatchNorm running
+        statistics are recomputed for the averaged weights by this many training-mode passes
+        of ``batch_size`` fresh noise vectors (:func:`.selection.recompute_batchnorm_statistics`),
+        for the final model and every selection candidate (default 64; 0: the averaged
+        buffers, as before 2026-12-17; docs/hull.md).
+    select_snapshots : bool
+        Hold out ``holdout_fraction`` of the measured particles from the fit and return the
+        candidate snapshot of the (averaged) generator closest to them by the critic-free
+        descriptor distance (:mod:`.selection`); candidates every ``select_every`` steps in
+        the second half of the fit and the last step. Recorded in ``provenance['selection']``
+        and ``curves['selection_step' / 'selection_distance']``.
+    holdout_fraction : float
+        Share of the measured particles held out when ``select_snapshots`` (0.2; 0: the
+        distance is taken in-sample, on the particles the fit uses).
+    select_every : int
+        Steps between candidate snapshots (500).
+    select_n_model : int
+        Hulls drawn from each candidate for its selection distance (1000).
     """
 
-    batch_size: int = 512
-    lr_generator: float = 0.01
-    lr_discriminator: float = 1e-4
-    critic_every: int = 10
-    critic_batches: int = 10
-    critic_batch_size: int = 256
-    kappa: int = 16
-    use_discriminator: bool = True
-    steps: int = 6000
-    seed: int = 0
-    checkpoint_every: int = 250
-    progress_every: int = 10
-    device: str = "auto"
-    softmax_temperature: float = 1.0
-    roughness_threshold_px: float = 2.0
-    critic_batchnorm: str = "joint"
+    # defaults: stereotwin.config.FIT_DEFAULTS (torch-free, so the API can read them)
+    batch_size: int = _DEFAULTS["batch_size"]
+    lr_generator: float = _DEFAULTS["lr_generator"]
+    lr_discriminator: float = _DEFAULTS["lr_discriminator"]
+    critic_every: int = _DEFAULTS["critic_every"]
+    critic_batches: int = _DEFAULTS["critic_batches"]
+    critic_batch_size: int = _DEFAULTS["critic_batch_size"]
+    kappa: int = _DEFAULTS["kappa"]
+    use_discriminator: bool = _DEFAULTS["use_discriminator"]
+    steps: int = _DEFAULTS["steps"]
+    seed: int = _DEFAULTS["seed"]
+    checkpoint_every: int = _DEFAULTS["checkpoint_every"]
+    progress_every: int = _DEFAULTS["progress_every"]
+    device: str = _DEFAULTS["device"]
+    softmax_temperature: float = _DEFAULTS["softmax_temperature"]
+    roughness_threshold_px: float = _DEFAULTS["roughness_threshold_px"]
+    critic_batchnorm: str = _DEFAULTS["critic_batchnorm"]
     discriminator_channels: list = field(default_factory=lambda: list(DEFAULT_DISCRIMINATOR_CHANNELS))
-    condon_shortley: bool = False
-    num_threads: int = 1
-    ema_decay: float = 0.995
+    condon_shortley: bool = _DEFAULTS["condon_shortley"]
+    num_threads: int = _DEFAULTS["num_threads"]
+    ema_decay: float = _DEFAULTS["ema_decay"]
+    bn_recompute_batches: int = _DEFAULTS["bn_recompute_batches"]
+    select_snapshots: bool = _DEFAULTS["select_snapshots"]
+    holdout_fraction: float = _DEFAULTS["holdout_fraction"]
+    select_every: int = _DEFAULTS["select_every"]
+    select_n_model: int = _DEFAULTS["select_n_model"]
 
     def __post_init__(self):
         for name in ("batch_size", "critic_every", "critic_batches", "critic_batch_size",
-                     "kappa", "checkpoint_every", "progress_every"):
+                     "kappa", "checkpoint_every", "progress_every", "select_every",
+                     "select_n_model"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
                 raise ParameterError(f"FitConfig.{name} must be a positive integer, got {v!r}.")
         if isinstance(self.steps, bool) or not isinstance(self.steps, (int, np.integer)) \
                 or self.steps < 0:
             raise ParameterError(f"FitConfig.steps must be >= 0, got {self.steps!r}.")
-        if self.kappa % 4:
-            raise ParameterError("FitConfig.kappa must be divisible by 4 (discriminator pools).")
+        if self.kappa % FIT_KAPPA_MULTIPLE:
+            raise ParameterError(f"FitConfig.kappa must be divisible by {FIT_KAPPA_MULTIPLE} "
+                                 "(discriminator pools).")
         for name in ("lr_generator", "lr_discriminator"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
@@ -191,6 +233,15 @@ class FitConfig:
         if not (0.0 <= float(self.ema_decay) < 1.0):
             raise ParameterError("FitConfig.ema_decay must be in [0, 1).")
         self.ema_decay = float(self.ema_decay)
+        if isinstance(self.bn_recompute_batches, bool) or \
+                not isinstance(self.bn_recompute_batches, (int, np.integer)) or \
+                self.bn_recompute_batches < 0:
+            raise ParameterError("FitConfig.bn_recompute_batches must be an integer >= 0.")
+        self.bn_recompute_batches = int(self.bn_recompute_batches)
+        if not (0.0 <= float(self.holdout_fraction) < 1.0):
+            raise ParameterError("FitConfig.holdout_fraction must be in [0, 1).")
+        self.holdout_fraction = float(self.holdout_fraction)
+        self.select_snapshots = bool(self.select_snapshots)
         if self.critic_batchnorm not in ("separate", "joint"):
             raise ParameterError("FitConfig.critic_batchnorm must be 'separate' or 'joint'.")
         self.discriminator_channels = [int(c) for c in self.discriminator_channels]
@@ -310,6 +361,16 @@ class _Fit:
         self.measured = measured
         self.cfg = cfg
         self.device = device
+        # held-out particles (select_snapshots): never drawn by the fit, only judged against
+        self.train_rows, self.holdout_rows = holdout_split(
+            len(measured), cfg.holdout_fraction if cfg.select_snapshots else 0.0)
+        self.train_set = (measured if self.holdout_rows.size == 0
+                          else subset_rows(measured, self.train_rows))
+        self.reference = None
+        if cfg.select_snapshots:
+            self.reference = SelectionReference(
+                measured, self.holdout_rows if self.holdout_rows.size else self.train_rows)
+        self.candidates: list[dict] = []  # {'step', 'distance', 'ks', 'state'}
         self.dtype = torch.float32
         with torch.random.fork_rng(devices=[]):  # seeded initialisation, global RNG untouched
             torch.manual_seed(cfg.seed)
@@ -330,6 +391,8 @@ class _Fit:
                                          "descriptor_distance", "negative_radius_fraction")}
         self.curves["critic_step"] = []
         self.curves["critic"] = []
+        self.curves["selection_step"] = []
+        self.curves["selection_distance"] = []
         self.last_critic = float("nan")
         self.ema = ({k: v.detach().clone() for k, v in self.gen.state_dict().items()}
                     if cfg.ema_decay > 0 else None)
@@ -347,10 +410,74 @@ class _Fit:
                     self.ema[k].copy_(v)
 
     def model_state(self) -> dict:
-        """Generator state of the fitted model (the moving average when enabled), on the CPU."""
+        """Generator state of the model at this step, on the CPU.
+
+        The moving average when enabled, with BatchNorm statistics recomputed for the
+        averaged weights (``bn_recompute_batches``; noise seeded by seed and step, so a
+        resumed fit gives the same state); else the generator itself.
+        """
         if self.ema is None:
             return _cpu_state(self.gen)
-        return {k: v.detach().to("cpu").clone() for k, v in self.ema.items()}
+        state = {k: v.detach().to("cpu").clone() for k, v in self.ema.items()}
+        if self.cfg.bn_recompute_batches:
+            state = recompute_batchnorm_statistics(
+                state, n_batches=self.cfg.bn_recompute_batches,
+                batch_size=self.cfg.batch_size,
+                seed=(self.cfg.seed * 1_000_003 + self.step) % (2 ** 63))
+        return state
+
+    def selection_due(self) -> bool:
+        cfg = self.cfg
+        return cfg.select_snapshots and (self.step == cfg.steps or (
+            self.step % cfg.select_every == 0 and 2 * self.step >= cfg.steps))
+
+    def evaluate_candidate(self) -> None:
+        """Judge the current model against the reference particles; keep it as a candidate."""
+        state = self.model_state()
+        res = selection_distance(state, self.reference, n_model=self.cfg.select_n_model)
+        self.candidates.append({"step": int(self.step), "distance": res["distance"],
+                                "ks": res["ks"], "state": state})
+        self.curves["selection_step"].append(int(self.step))
+        self.curves["selection_distance"].append(res["distance"])
+
+    def final_state(self) -> tuple[dict, dict | None]:
+        """The model's generator state and the selection record (None without selection)."""
+        cfg = self.cfg
+        if not cfg.select_snapshots:
+            return self.model_state(), None
+        if not any(c["step"] == self.step for c in self.candidates):
+            self.evaluate_candidate()
+        # candidates of the second half of *this* configuration (steps may have been raised)
+        eligible = [c for c in self.candidates
+                    if 2 * c["step"] >= cfg.steps or c["step"] == self.step]
+        best = min(eligible, key=lambda c: (c["distance"], -c["step"]))
+        ref = self.reference
+        warnings = []
+        if ref.n < 100:
+            warnings.append({
+                "code": "selection_small_reference",
+                "message": f"The selection distance uses {ref.n} reference particles; its "
+                           "KS noise (~1.36/sqrt(n)) may exceed the differences it ranks.",
+                "n_reference": ref.n})
+        record = {
+            "criterion": ("mean two-sample KS over " + ", ".join(SELECTION_DESCRIPTORS)
+                          + f" at kappa = {SELECTION_KAPPA}: true projections of "
+                          f"{cfg.select_n_model} candidate hulls vs the reference particles"),
+            "holdout_fraction": cfg.holdout_fraction,
+            "in_sample": bool(self.holdout_rows.size == 0),
+            "n_reference": ref.n,
+            "n_fit_particles": int(len(self.train_set)),
+            "reference_rows": [int(r) for r in ref.rows],
+            "reference_rows_sha256": ref.rows_sha256(),
+            "n_model": cfg.select_n_model,
+            "candidates": [{"step": c["step"], "distance": c["distance"], "ks": dict(c["ks"])}
+                           for c in eligible],
+            "chosen_step": best["step"],
+            "chosen_distance": best["distance"],
+            "last_step_distance": next(c["distance"] for c in eligible if c["step"] == self.step),
+            "warnings": warnings,
+        }
+        return best["state"], record
 
     # -- data --------------------------------------------------------------------------
     def _simulate(self, n: int, groups: int = 1):
@@ -365,7 +492,7 @@ class _Fit:
         return grid_r, self.grid.project(grid_r, self.cfg.softmax_temperature)
 
     def _measured(self, n: int) -> torch.Tensor:
-        r = self.measured.random_batch(n, self.cfg.kappa, self.np_rng)
+        r = self.train_set.random_batch(n, self.cfg.kappa, self.np_rng)
         return torch.as_tensor(np.asarray(r), dtype=self.dtype).to(self.device)
 
     # -- steps -------------------------------------------------------------------------
@@ -440,6 +567,7 @@ class _Fit:
             "curves": {k: list(v) for k, v in self.curves.items()},
             "generator_ema": None if self.ema is None else
             {k: v.detach().to("cpu").clone() for k, v in self.ema.items()},
+            "selection_candidates": [dict(c) for c in self.candidates],
         }
 
     def restore(self, ck: dict, measured_hash: str) -> None:
@@ -468,6 +596,7 @@ class _Fit:
         if self.ema is not None:
             self.ema = {k: v.to(self.device) for k, v in ck["generator_ema"].items()}
         self.curves = {k: list(v) for k, v in ck["curves"].items()}
+        self.candidates = [dict(c) for c in ck.get("selection_candidates", [])]
         self.step = int(ck["step"])
         if self.curves["critic"]:
             self.last_critic = float(self.curves["critic"][-1])
@@ -549,11 +678,14 @@ def fit_hull_model(measured, config: FitConfig | None = None, *,
                 fit.curves[k].append(v)
             fit.update_ema()
             fit.step += 1
+            if fit.selection_due():
+                fit.evaluate_candidate()
             if ck_path is not None and (fit.step % cfg.checkpoint_every == 0
                                         or fit.step == cfg.steps):
                 _atomic_save(fit.checkpoint(mhash), ck_path)
             if fit.step % cfg.progress_every == 0 or fit.step == cfg.steps:
                 report()
+        state, selection = fit.final_state()
         elapsed = time.perf_counter() - t0
         provenance = {
             "measured_sha256": mhash,
@@ -566,8 +698,14 @@ def fit_hull_model(measured, config: FitConfig | None = None, *,
             "resumed_from_step": -1 if resumed_from is None else int(resumed_from),
             "fit_wall_s_this_call": float(elapsed),
             "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            "n_fit_particles": int(len(fit.train_set)),
+            "bn_statistics": ("running statistics of the fit" if cfg.ema_decay == 0 else
+                              "recomputed for the averaged weights" if cfg.bn_recompute_batches
+                              else "averaged running statistics"),
         }
-        return HullModel(fit.model_state(), pixel_size_nm=float(measured.pixel_size_nm),
+        if selection is not None:
+            provenance["selection"] = selection
+        return HullModel(state, pixel_size_nm=float(measured.pixel_size_nm),
                          config=cfg.to_dict(), provenance=provenance,
                          curves={k: list(v) for k, v in fit.curves.items()})
     finally:

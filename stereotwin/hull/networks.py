@@ -58,10 +58,46 @@ class GroupedBatchNorm1d(nn.BatchNorm1d):
     samples and, for 3D input, the ``L`` positions), exactly as ``g`` separate BatchNorm
     calls on the blocks would, in one pass: this is how the critic's 10 mini-batches of 256
     are evaluated at once (READING item 15: "keep it lean"). The running statistics are
-    updated once per call with the mean over groups of the blocks' statistics (unbiased
-    variance) and the usual momentum. In eval mode the running statistics are used.
+    updated once per *group*, in order, as ``g`` separate calls would update them
+    (``per_group_running_stats=True``, default): with momentum ``m`` the old value keeps the
+    weight ``(1 - m)^g`` and block ``i`` the weight ``m (1 - m)^(g - 1 - i)`` (unbiased
+    variance). ``per_group_running_stats=False`` is the former rule, one update per call
+    with the mean over the blocks (docs/hull.md compares both). ``momentum=None`` is the
+    cumulative average over all blocks seen, as in ``nn.BatchNorm1d`` (used to recompute the
+    statistics of averaged weights). In eval mode the running statistics are used.
     Parameters and buffers are those of ``nn.BatchNorm1d`` (same state-dict names).
     """
+
+    def __init__(self, num_features: int, *args, per_group_running_stats: bool = True, **kw):
+        super().__init__(num_features, *args, **kw)
+        self.per_group_running_stats = bool(per_group_running_stats)
+
+    @torch.no_grad()
+    def _update_running(self, means: torch.Tensor, variances: torch.Tensor) -> None:
+        """Fold ``(g, C)`` block means and unbiased variances into the running statistics."""
+        g = means.shape[0]
+        if self.momentum is None:  # cumulative average, one entry per block
+            n0 = float(self.num_batches_tracked)
+            w_old = n0 / (n0 + g)
+            w = torch.full((g,), 1.0 / (n0 + g), dtype=means.dtype, device=means.device)
+            self.num_batches_tracked.add_(g)
+        elif self.per_group_running_stats:
+            m = float(self.momentum)
+            w_old = (1.0 - m) ** g
+            w = m * (1.0 - m) ** torch.arange(g - 1, -1, -1, dtype=means.dtype,
+                                              device=means.device)
+            self.num_batches_tracked.add_(g)
+        else:
+            m = float(self.momentum)
+            w_old = 1.0 - m
+            w = torch.full((g,), m / g, dtype=means.dtype, device=means.device)
+            self.num_batches_tracked.add_(1)
+        if g == 1:
+            self.running_mean.mul_(w_old).add_(means[0] * w[0])
+            self.running_var.mul_(w_old).add_(variances[0] * w[0])
+        else:
+            self.running_mean.mul_(w_old).add_(w @ means)
+            self.running_var.mul_(w_old).add_(w @ variances)
 
     def forward(self, x: torch.Tensor, groups: int = 1) -> torch.Tensor:  # noqa: D102
         c = x.shape[-1]
@@ -78,13 +114,10 @@ class GroupedBatchNorm1d(nn.BatchNorm1d):
         var = torch.bmm(ones, dev * dev)                  # biased, as BatchNorm normalises
         scale = self.weight * torch.rsqrt(var + self.eps)  # (g, 1, C)
         y = dev * scale + self.bias
-        with torch.no_grad():
+        if self.track_running_stats:
             count = xg.shape[1]
-            m = mean.reshape(groups, c).mean(0)
-            v = var.reshape(groups, c).mean(0) * (count / max(count - 1, 1))
-            self.running_mean.mul_(1.0 - self.momentum).add_(self.momentum * m)
-            self.running_var.mul_(1.0 - self.momentum).add_(self.momentum * v)
-            self.num_batches_tracked.add_(1)
+            self._update_running(mean.detach().reshape(groups, c),
+                                 var.detach().reshape(groups, c) * (count / max(count - 1, 1)))
         return y.reshape(x.shape)
 
 
