@@ -89,6 +89,7 @@ __all__ = [
     "EXCLUSION_REASONS",
     "NoSphereRunError",
     "OutlineAnalysis",
+    "PAPER_RUN_OPTIONS",
     "RunFits",
     "analyse_outline",
     "convex_runs",
@@ -431,6 +432,14 @@ class NoSphereRunError(ParameterError):
 
 #: Reasons a convex run can be left out of the weighted mean of ``r_sphere``.
 EXCLUSION_REASONS = ("short", "collinear", "facet")
+
+#: The runs of the paper's ``r_sphere`` as printed (sec:sphere_packing_fitting), for
+#: :func:`fit_convex_runs` / :func:`sphere_radius`: clamped ends (``o_i = o_1`` for
+#: ``i < 1``, ``l(o_0) = l(o_{k+1}) != 1``), no facet bound, and every run that defines a
+#: circle (3 pixels; the paper sets no minimum, a 2-pixel run fits no circle). With the
+#: weights ``#I = m`` this is the literal estimator; the defaults of this module differ
+#: (cyclic, facet bound, 10 px minimum; docs/outline.md).
+PAPER_RUN_OPTIONS = {"cyclic": False, "max_run_radius": None, "min_run_length": 3}
 
 
 def _hull_vertices(o: np.ndarray) -> np.ndarray:

@@ -65,6 +65,7 @@ __all__ = [
     "interaction_constant",
     "hrtem_hull_voxels",
     "hrtem_particle_voxels",
+    "hull_radius_fn",
     "hrtem_image",
     "render_hrtem_particle",
 ]
@@ -258,6 +259,29 @@ def hrtem_hull_voxels(kind: str, semi_axes_nm, rotation, voxel_size_nm: float):
     return out, -n[::-1].astype(np.float64) * v
 
 
+def hull_radius_fn(kind: str, semi_axes_nm, rotation):
+    """Star-point radius function of a generator hull (centre at 0), lab frame.
+
+    Returns a callable ``directions (..., 3) xyz -> radii_nm`` (the hull of
+    :func:`hrtem_hull_voxels`: ``1 / sqrt(sum (q_i / a_i)^2)`` for ellipsoids,
+    ``1 / max(max |q_i / a_i|, sum |q_i / a_i| / 1.5)`` for the truncated octahedron,
+    ``q = R^T u``), for the twins' packing domain.
+    """
+    kind = _canonical_kind(kind)
+    ax = np.asarray(semi_axes_nm, dtype=np.float64).reshape(3)
+    rot = np.asarray(rotation, dtype=np.float64)
+
+    def radius(directions):
+        u = np.asarray(directions, dtype=np.float64)
+        u = u / np.linalg.norm(u, axis=-1, keepdims=True)
+        s = np.abs(u @ rot) / ax  # body frame q = R^T u, scaled
+        if kind == "truncated_octahedron":
+            return 1.0 / np.maximum(s.max(axis=-1), s.sum(axis=-1) / 1.5)
+        return 1.0 / np.sqrt((s**2).sum(axis=-1))
+
+    return radius
+
+
 def _crystal_frame(zone_axis, first_reflection, angle_rad: float) -> np.ndarray:
     """Crystal to lab rotation ``M``: zone axis along lab z, first reflection at
     ``angle_rad`` from lab x towards lab y."""
@@ -284,9 +308,10 @@ def hrtem_particle_voxels(
     rotation=None,
     voxel_size_nm: float = 0.102,
     n_spheres: int | None = None,
-    n_scale: float = 1.5,
+    n_scale: float = 1.0,
     max_iterations: int = 3000,
     seed=0,
+    count_rule: str | None = None,
 ):
     """A closed union of balls in a hull: ``c_delta(U_i B(p_i, r))`` (§2.2.2).
 
@@ -307,11 +332,16 @@ def hrtem_particle_voxels(
     voxel_size_nm : float
     n_spheres : int, optional
         Number of balls; default ``round(n_scale * 3 V / (4 pi r^3))`` with ``V`` the
-        voxel-counted hull volume (computed here, not by the packing module, so the
-        packing's own count rule does not change the particles).
+        voxel-counted volume of the packing domain.
     n_scale : float
-        See ``n_spheres``; 1.5 packs denser than the paper's count (1); the closed body
-        then holds ~0.77-0.85 of the hull's volume (docs/synthetic.md).
+        See ``n_spheres``; 1 is the twins' count (the particle is then a member of the
+        family the HR calibration fits, docs/outline.md §8); the generator used 1.5 with
+        ``count_rule="paper"`` before 2026-12-17.
+    count_rule : {"silhouette", "paper"}, optional
+        Packing domain, as for the twins (:func:`stereotwin.twins.packing.packing_domain`):
+        default :data:`stereotwin.twins.packing.DEFAULT_COUNT_RULE` (the hull grown by a
+        margin, so that the particle's projections match the hull's); ``"paper"`` packs
+        into the hull itself.
     max_iterations : int
         Packing cap; the packing also stops on a stalled overlap.
     seed : int or numpy.random.Generator
@@ -342,11 +372,20 @@ def hrtem_particle_voxels(
             f"the hull's smallest semi-axis {np.min(semi):.3g} nm must exceed r_sphere_nm "
             f"({r_sphere_nm} nm) by a voxel")
     rot = random_rotation(rng) if rotation is None else np.asarray(rotation, dtype=np.float64)
+    from stereotwin.twins.packing import DEFAULT_COUNT_RULE, check_count_rule, packing_domain
+
+    rule = check_count_rule(DEFAULT_COUNT_RULE if count_rule is None else count_rule)
     hull_vox, origin = hrtem_hull_voxels(kind, semi, rot, voxel_size_nm)
     v = float(voxel_size_nm)
     hull_volume = float(np.count_nonzero(hull_vox)) * v**3
-    if n_spheres is None:
-        n_from_volume = n_scale * 3.0 * hull_volume / (4.0 * math.pi * r_sphere_nm**3)
+    margin = 0.0
+    if rule != "paper":  # the twins' packing domain: the hull grown along its normals
+        hull_vox, origin, margin = packing_domain(
+            hull_radius_fn(kind, semi, rot), r_sphere_nm=float(r_sphere_nm),
+            voxel_size_nm=v, count_rule=rule)
+    domain_volume = float(np.count_nonzero(hull_vox)) * v**3
+    if n_spheres is None:  # sphere_count (§2.4) on the packing domain
+        n_from_volume = n_scale * 3.0 * domain_volume / (4.0 * math.pi * r_sphere_nm**3)
         n_spheres = max(1, int(round(n_from_volume)))
     packing = pack_spheres(hull_vox, voxel_size_nm=v, r_sphere_nm=float(r_sphere_nm),
                            n_spheres=int(n_spheres), max_iterations=int(max_iterations),
@@ -358,6 +397,8 @@ def hrtem_particle_voxels(
         "hull": {"kind": kind, "semi_axes_nm": semi.tolist(), "rotation": rot.tolist(),
                  "volume_nm3": hull_volume},
         "n_spheres": int(n_spheres),
+        "count_rule": rule, "n_scale": float(n_scale), "packing_margin_nm": margin,
+        "packing_domain_volume_nm3": domain_volume,
         "packing": packing.summary(),
         "volume_nm3": float(np.count_nonzero(vox)) * v**3,
     }
@@ -575,7 +616,8 @@ def render_hrtem_particle(
     semi_axes_nm=None,
     body_orientation: str = "auto",
     n_spheres: int | None = None,
-    n_scale: float = 1.5,
+    n_scale: float = 1.0,
+    count_rule: str | None = None,
     centre_px=None,
     lattice: bool = True,
     **imaging,
@@ -613,7 +655,8 @@ def render_hrtem_particle(
         ``"crystal"``: the hull's axes are the crystal's cube axes, so the
         octahedron's facets match the lattice (zone axis along the beam);
         ``"random"``: a random 3D rotation; ``"auto"``: crystal for the faceted hull.
-    n_spheres, n_scale : see :func:`hrtem_particle_voxels`
+    n_spheres, n_scale, count_rule : see :func:`hrtem_particle_voxels` (default: the
+        twins' count rule, so the particle is of the family the HR calibration fits)
     centre_px : (row, col), optional
         Where the centre of the projection's bounding box goes (integer pixels).
     lattice : bool
@@ -661,7 +704,7 @@ def render_hrtem_particle(
         vox, _, info = hrtem_particle_voxels(
             r_sphere_nm=r_sphere_nm, delta_nm=delta_nm, hull=kind, size_nm=size_nm,
             semi_axes_nm=semi_axes_nm, rotation=rot, voxel_size_nm=v, n_spheres=n_spheres,
-            n_scale=n_scale, seed=rng_body)
+            n_scale=n_scale, seed=rng_body, count_rule=count_rule)
         info["hull"]["orientation"] = "crystal" if crystal else "random"
         info["hull"]["size_nm"] = float(2 * max(info["hull"]["semi_axes_nm"]))
         truth.update(info)

@@ -372,7 +372,7 @@ def _noisy_highres_mask():
     centres = u * 6.0 * rng.uniform(0, 1, 40)[:, None] ** (1 / 3)
     vox, _ = union_of_balls(centres, 2.5, 0.102)
     hr = render_highres_particle(vox, 0.102, seed=1, dose_e_per_px=200.0)
-    mask, _ = segment_highres(hr.image, 0.102)
+    mask, _ = segment_highres(hr.image, 0.102, edge="otsu")  # the former default
     return mask
 
 

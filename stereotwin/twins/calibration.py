@@ -3,8 +3,10 @@
 1. **Sphere radius.** Each high-resolution mask is analysed by
    :func:`stereotwin.outline.analyse_outline` (convex runs, least-squares
    circles). The circle radii ``r_I`` of the runs of all images are pooled,
-   by default with their **median**; ``r_sphere_statistic="weighted_mean"`` is
-   the paper's ``sum_I r_I #I / sum_I #I``. Measured on true silhouettes of
+   by default with their **median**; ``r_sphere_statistic="paper"`` is the
+   printed ``sum_I r_I #I / sum_I #I`` taken literally (clamped ends, no facet
+   bound), ``"weighted_mean_bounded"`` the same weights on the project's runs
+   (cyclic, facet bound; formerly ``"weighted_mean"``). Measured on true silhouettes of
    closed packings with known ``r``: the weighted mean reads 6-30% high with
    2-4% noise (long runs that follow the particle's curvature get large radii
    and large weights), the median is within 1% with 0.5% noise
@@ -19,6 +21,10 @@
    the measured one; if it exceeds it, ``delta_- = delta``, else
    ``delta_+ = delta``; stop when ``delta_+ - delta_- <= tolerance_nm``
    (default half a voxel) and return the midpoint.
+5. **Warnings** (:attr:`PackingParameters.warnings`, never silent): a delta
+   within one tolerance of a bracket end, a measured ``gamma_O`` above the
+   model's roughest (``delta = 0``) or below its smoothest simulated value, an
+   ``r_sphere`` outer iteration that did not converge.
 
 Choices (READING item 9):
 
@@ -106,9 +112,23 @@ class PackingParameters:
     r_sphere_method : str
         ``"direct"`` (outline estimate) or ``"matched"`` (estimator-bias corrected).
     r_sphere_statistic : str
-        ``"median"`` or ``"weighted_mean"`` (the paper's) pooling of the run radii.
+        Pooling of the run radii, one of :data:`R_SPHERE_STATISTICS`: ``"median"``,
+        ``"paper"`` (the printed run-weighted mean, literal) or ``"weighted_mean_bounded"``.
     r_sphere_estimate_nm : float or None
         The outline estimate of the measured images (equals ``r_sphere_nm`` for "direct").
+    count_rule : str
+        Packing domain of the twins and of this calibration's packings:
+        ``"silhouette"`` (default: the hull grown so that twin projections match the
+        hull's) or ``"paper"`` (the hull itself, §2.4); see
+        :func:`stereotwin.twins.packing.packing_domain`.
+    delta_statistic : str
+        What the delta bisection matched (:data:`DELTA_STATISTICS`).
+    concave_radius_measured_nm : float or None
+        Median concave-run radius of the measured outlines (:func:`concave_radii_nm`).
+    warnings : list of dict
+        What a user must know about this calibration, each ``{"code", "message", ...numbers}``:
+        ``"delta_at_bracket_edge"``, ``"gamma_above_reachable"``, ``"gamma_below_reachable"``,
+        ``"r_sphere_not_converged"`` (see :func:`calibrate_packing`). Empty when none.
     """
 
     r_sphere_nm: float
@@ -130,6 +150,10 @@ class PackingParameters:
     r_sphere_method: str = "direct"
     r_sphere_statistic: str = "median"
     r_sphere_estimate_nm: float | None = None
+    warnings: list = field(default_factory=list)
+    delta_statistic: str = "gamma"
+    concave_radius_measured_nm: float | None = None
+    count_rule: str = "silhouette"  # stereotwin.twins.packing.COUNT_RULES (docs/twins.md)
 
     def __post_init__(self):
         self.validate()
@@ -182,7 +206,47 @@ def hull_radius_table(hull_model, coefficients_nm, *, n_theta: int = 181,
 
 
 #: Statistics of the per-run circle radii that :func:`measure_highres` can pool.
-R_SPHERE_STATISTICS = ("median", "weighted_mean")
+#: ``"median"``: median of the run radii of the project's runs (cyclic, facet bound,
+#: at least 10 px); ``"paper"``: the printed formula, literal (clamped ends, no facet
+#: bound, ``#I = m``, runs of >= 3 px); ``"weighted_mean_bounded"``: the printed weights on
+#: the project's runs (called ``"weighted_mean"`` before and described as the paper's, which
+#: it is not: cyclic ends and the facet bound).
+R_SPHERE_STATISTICS = ("median", "paper", "weighted_mean_bounded")
+
+
+def _weighted_mean_nm(radii_nm: np.ndarray, runs: list) -> float:
+    # sec:sphere_packing_fitting: r_sphere = sum_I r_I #I / sum_I #I, #I = m (pixels - 1)
+    w = np.array([ln - 1 for _, ln in runs], float)
+    return float(np.sum(radii_nm * w) / np.sum(w)) if w.size and w.sum() > 0 else float("nan")
+
+
+#: Statistics that :func:`calibrate_packing` matches to find ``delta``: ``"gamma"`` (the
+#: paper's outline roughness ``gamma_O`` at ``h = r_sphere``) and ``"concave_radius"`` (the
+#: median circle radius of the outline's concave runs: a closing with a ball of radius delta
+#: leaves concave arcs of radius about delta; docs/outline.md §8).
+DELTA_STATISTICS = ("gamma", "concave_radius")
+#: Shortest concave run (px) that :func:`concave_radius_nm` fits.
+CONCAVE_MIN_RUN_PX = 5
+
+
+def concave_radii_nm(mask, pixel_size_nm: float, *, offset: int = 10,
+                     min_run_length: int = CONCAVE_MIN_RUN_PX) -> np.ndarray:
+    """Circle radii (nm) of the concave runs of a mask's outline.
+
+    The outline is traversed backwards, so that its concave runs are the convex runs of
+    :func:`stereotwin.outline.fit_convex_runs` (same labels and circle fits, no facet bound).
+    """
+    from stereotwin import outline as ol
+
+    o = np.ascontiguousarray(ol.trace_outline(np.asarray(mask, bool))[::-1])
+    fits = ol.fit_convex_runs(o, offset, min_run_length=min_run_length, max_run_radius=None)
+    return np.asarray(fits.radii_px, float) * float(pixel_size_nm)
+
+
+def _concave_statistic(masks_px, offset: int) -> float:
+    radii = np.concatenate([concave_radii_nm(m, px, offset=offset) for m, px in masks_px]
+                           + [np.zeros(0)])
+    return float(np.median(radii)) if radii.size else float("nan")
 
 
 def measure_highres(highres_masks, *, offset: int = 10, min_run_length: int = 10,
@@ -193,27 +257,28 @@ def measure_highres(highres_masks, *, offset: int = 10, min_run_length: int = 10
     ----------
     highres_masks : list of (mask, pixel_size_nm)
     offset, min_run_length
-        Outline analysis (:func:`stereotwin.outline.analyse_outline`).
-    statistic : {"median", "weighted_mean"}
-        How the circle radii ``r_I`` of the convex runs of all images are pooled.
-        ``"weighted_mean"`` is the paper's ``sum r_I #I / sum #I``. Default
-        ``"median"`` (a deviation, measured): on true silhouettes of closed packings
-        (r = 1.3/1.6/1.9 nm, delta = 0.8 nm, 18 views) the weighted mean read
-        1.70/1.83/2.01 nm (sd 2-4%), the median 1.31/1.60/1.88 nm (sd 0.5%): long
-        runs that follow the particle's own curvature get large radii and large
-        weights.
+        Outline analysis (:func:`stereotwin.outline.analyse_outline`); ``min_run_length``
+        does not apply to ``"paper"``.
+    statistic : {"median", "paper", "weighted_mean_bounded"}
+        How the circle radii ``r_I`` of the convex runs of all images are pooled
+        (:data:`R_SPHERE_STATISTICS`). ``"paper"`` is the printed
+        ``sum r_I #I / sum #I`` over the runs of :data:`stereotwin.outline.PAPER_RUN_OPTIONS`
+        (clamped ends, no facet bound), pooled over all images' runs.
+        ``"weighted_mean_bounded"`` puts the same weights on the project's runs (cyclic,
+        facet bound). Default ``"median"`` (measured, docs/twins.md and docs/outline.md).
 
     Returns
     -------
-    dict with ``r_sphere_nm`` (the chosen statistic), ``r_sphere_weighted_mean_nm``,
-    ``r_sphere_median_nm``, ``gamma_measured`` (``h = r_sphere_nm``),
-    ``r_sphere_per_image_nm`` (the paper's per-image estimate), ``gamma_per_image``,
+    dict with ``r_sphere_nm`` (the chosen statistic), ``r_sphere_median_nm``,
+    ``r_sphere_weighted_mean_bounded_nm``, ``r_sphere_paper_nm``, ``gamma_measured``
+    (``h = r_sphere_nm``), ``r_sphere_per_image_nm`` (per-image weighted mean of the
+    project's runs, as :func:`~stereotwin.outline.analyse_outline`), ``gamma_per_image``,
     ``pixel_size_nm`` (of the first image).
     """
     from stereotwin import outline as ol
 
     if statistic not in R_SPHERE_STATISTICS:
-        raise ParameterError(f"statistic must be one of {R_SPHERE_STATISTICS}")
+        raise ParameterError(f"statistic must be one of {R_SPHERE_STATISTICS}, got {statistic!r}")
     if not highres_masks:
         raise ParameterError("at least one high-resolution mask is needed")
     analyses = []
@@ -225,15 +290,23 @@ def measure_highres(highres_masks, *, offset: int = 10, min_run_length: int = 10
         analyses.append(ol.analyse_outline(np.asarray(mask), float(px), offset=offset,
                                            min_run_length=min_run_length))
     radii = np.concatenate([a.run_radii_px * a.pixel_size_nm for a in analyses])
-    weights = np.concatenate([np.array([ln - 1 for _, ln in a.runs], float) for a in analyses])
-    r_wmean = float(np.sum(radii * weights) / np.sum(weights))
+    runs = [run for a in analyses for run in a.runs]
+    r_wmean = _weighted_mean_nm(radii, runs)
     r_median = float(np.median(radii))
-    r = r_median if statistic == "median" else r_wmean
-    gammas = [ol.roughness(a.outline, r / a.pixel_size_nm) for a in analyses]
+    # the literal print: clamped ends, no facet bound, every run that defines a circle
+    paper = [ol.fit_convex_runs(a.outline, offset, **ol.PAPER_RUN_OPTIONS) for a in analyses]
+    p_radii = np.concatenate([f.radii_px * a.pixel_size_nm for f, a in zip(paper, analyses)])
+    r_paper = _weighted_mean_nm(p_radii, [run for f in paper for run in f.runs])
+    r = {"median": r_median, "paper": r_paper, "weighted_mean_bounded": r_wmean}[statistic]
+    if not np.isfinite(r) or r <= 0:
+        raise ol.NoSphereRunError(f"the {statistic!r} statistic found no convex run to pool")
+    gammas = [ol.roughness(a.outline, min(r / a.pixel_size_nm, ol.max_roughness_h_px(a.outline)))
+              for a in analyses]
     return {
         "r_sphere_nm": r,
-        "r_sphere_weighted_mean_nm": r_wmean,
         "r_sphere_median_nm": r_median,
+        "r_sphere_weighted_mean_bounded_nm": r_wmean,
+        "r_sphere_paper_nm": r_paper,
         "gamma_measured": float(np.mean(gammas)),
         "r_sphere_per_image_nm": [a.r_sphere_nm for a in analyses],
         "gamma_per_image": gammas,
@@ -369,14 +442,20 @@ def simulated_roughness(packings, rotations, r_sphere_nm: float, delta_nm: float
 
 
 def _pack_hulls(hull_model, n_hulls, seed, r, voxel_size_nm, max_iterations, n_scale,
-                stop_on_stall, report):
+                stop_on_stall, report, count_rule=None):
+    """Pack ``n_hulls`` hulls of the model with the twins' rule (``count_rule``, default
+    :data:`~stereotwin.twins.packing.DEFAULT_COUNT_RULE`: the same packing domain as
+    :func:`~stereotwin.twins.twin.build_twin`; it does not depend on ``delta``)."""
+    from stereotwin.twins.packing import DEFAULT_COUNT_RULE, packing_domain
+
+    rule = DEFAULT_COUNT_RULE if count_rule is None else count_rule
     packings, rotations, info = [], [], []
     for k in range(int(n_hulls)):
         ss = np.random.SeedSequence(seed, spawn_key=(k,))
         s_hull, s_pack, s_rot = ss.spawn(3)
         coeff = hull_model.sample_coefficients_nm(1, int(s_hull.generate_state(1)[0]))[0]
-        hull, origin = voxelize_hull(hull_radius_table(hull_model, coeff),
-                                     voxel_size_nm=voxel_size_nm)
+        hull, origin, _ = packing_domain(hull_radius_table(hull_model, coeff), r_sphere_nm=r,
+                                         voxel_size_nm=voxel_size_nm, count_rule=rule)
         pk = pack_spheres(hull, voxel_size_nm=voxel_size_nm, r_sphere_nm=r, origin_nm=origin,
                           seed=s_pack, max_iterations=max_iterations, n_scale=n_scale,
                           stop_on_stall=stop_on_stall)
@@ -430,6 +509,7 @@ def calibrate_packing(
     r_tolerance: float = 0.02,
     offset: int = 10,
     min_run_length: int = 10,
+    delta_statistic: str = "gamma",
 ) -> PackingParameters:
     """Calibrate ``r_sphere`` and ``delta`` of the sphere packing model (§2.4).
 
@@ -470,9 +550,10 @@ def calibrate_packing(
         ``r_tolerance`` (relative); the returned pair is the last one the bisection
         ran for. It removes an estimator's bias but amplifies its noise by the
         inverse of its slope (0.55 for the weighted mean: measured, docs/twins.md).
-    r_sphere_statistic : {"median", "weighted_mean"}
-        Pooling of the run radii (:func:`measure_highres`); ``"weighted_mean"`` is
-        the paper's formula, default ``"median"`` (measured nearly unbiased).
+    r_sphere_statistic : {"median", "paper", "weighted_mean_bounded"}
+        Pooling of the run radii (:func:`measure_highres`); ``"paper"`` is the printed
+        formula taken literally, default ``"median"`` (measured nearly unbiased on
+        silhouettes and the least spread on segmented HR outlines, docs/outline.md §8).
         Otsu masks of bright-field images read larger radii than true silhouettes
         (READING 13); ``imaging=bright_field_imaging()`` lets the virtual outlines
         carry the same segmentation, but with the weighted mean it did not recover
@@ -482,11 +563,24 @@ def calibrate_packing(
         default the silhouette (the paper's virtual projection).
     offset, min_run_length
         Outline analysis (see :mod:`stereotwin.outline`).
+    delta_statistic : {"gamma", "concave_radius"}
+        What the bisection matches (:data:`DELTA_STATISTICS`): ``"gamma"`` (the paper's
+        ``gamma_O`` at ``h = r_sphere``) or ``"concave_radius"`` (the median radius of the
+        concave runs of all outlines, :func:`concave_radii_nm`; larger when delta is larger,
+        so a simulated value below the measured one means "close more"). The trace records
+        ``gamma_O`` at every step and, for ``"concave_radius"``, the simulated and measured
+        concave radii (``concave_radius_simulated_nm``, ``concave_radius_measured_nm``).
 
     Returns
     -------
     PackingParameters
-        With ``bisection_trace`` (every step of every round, ``round`` key) and, for
+        With ``warnings`` (list of ``{"code", "message", ...numbers}``):
+        ``"delta_at_bracket_edge"`` (delta within ``tolerance_nm`` of an end of
+        ``delta_range_nm``), ``"gamma_above_reachable"`` (measured ``gamma_O`` above the
+        simulated one at the lower end, evaluated when delta ends there),
+        ``"gamma_below_reachable"`` (below every simulated one, at the upper end),
+        ``"r_sphere_not_converged"`` (``"matched"``: no radius update within
+        ``r_tolerance`` in ``max_outer`` rounds); with ``bisection_trace`` (every step of every round, ``round`` key) and, for
         ``"matched"``, the rounds in ``bisection_trace[i]["round"]`` and the
         estimator values ``r_hat_simulated_nm``.
     """
@@ -501,13 +595,20 @@ def calibrate_packing(
     if not tol > 0:
         raise ParameterError("tolerance_nm must be positive")
     report = progress or (lambda info: None)
+    if delta_statistic not in DELTA_STATISTICS:
+        raise ParameterError(f"delta_statistic must be one of {DELTA_STATISTICS}, "
+                             f"got {delta_statistic!r}")
 
     meas = measure_highres(highres_masks, offset=offset, min_run_length=min_run_length,
                            statistic=r_sphere_statistic)
     r_hat = meas["r_sphere_nm"]
     gamma_m = meas["gamma_measured"]  # h = r_hat
     px = meas["pixel_size_nm"]
-    report({"stage": "measured", "r_sphere_nm": r_hat, "gamma_measured": gamma_m})
+    concave_m = _concave_statistic([(np.asarray(m), float(p)) for m, p in highres_masks], offset)
+    if delta_statistic == "concave_radius" and not np.isfinite(concave_m):
+        raise ParameterError("delta_statistic='concave_radius': the outlines have no concave run")
+    report({"stage": "measured", "r_sphere_nm": r_hat, "gamma_measured": gamma_m,
+            "concave_radius_nm": concave_m})
 
     r = r_hat
     trace = []
@@ -536,11 +637,18 @@ def calibrate_packing(
                 return_masks=True, caches=caches_for(packings, rotations, r))
             last["masks"], last["delta_nm"] = masks, d
             gamma_s = float(np.mean(gammas))
+            concave_s = (_concave_statistic([(m, px) for m in masks], offset)
+                         if delta_statistic == "concave_radius" else None)  # ~4x gamma's cost
             entry = {"round": rnd, "step": step, "r_sphere_nm": r, "delta_nm": d,
                      "low_nm": lo, "high_nm": hi, "gamma_simulated": gamma_s,
                      "gamma_std": float(np.std(gammas)), "gammas": gammas,
-                     "gamma_measured": gamma_m}
-            if gamma_s > gamma_m:  # too rough: close more
+                     "gamma_measured": gamma_m, "concave_radius_simulated_nm": concave_s,
+                     "concave_radius_measured_nm": concave_m}
+            if delta_statistic == "gamma":
+                close_more = gamma_s > gamma_m  # too rough: close more
+            else:  # concave arcs too tight (or none): close more
+                close_more = not (concave_s >= concave_m)
+            if close_more:
                 lo = d
             else:
                 hi = d
@@ -554,8 +662,10 @@ def calibrate_packing(
     packings, rotations, _ = _pack_hulls(hull_model, n_hulls, seed, r, voxel_size_nm,
                                          max_iterations, n_scale, stop_on_stall, report)
     delta, _, _ = bisect(packings, rotations, r, lo0, hi0, 0, tol)
+    converged = None
     if r_sphere_method == "matched":
         history = []
+        converged = False
         for rnd in range(int(max_outer)):
             # the estimator on the projections of the last bisection step (within tol/2)
             r_hat_sim = measure_highres([(m, px) for m in last["masks"]], offset=offset,
@@ -568,7 +678,8 @@ def calibrate_packing(
                           "r_hat_measured_nm": r_hat, "r_new_nm": r_new})
             report({"stage": "r_update", "round": rnd, "r_sphere_nm": r, "r_new_nm": r_new,
                     "delta_nm": delta})
-            if abs(r_new - r) <= r_tolerance * r or rnd == int(max_outer) - 1:
+            converged = abs(r_new - r) <= r_tolerance * r
+            if converged or rnd == int(max_outer) - 1:
                 break  # (r, delta) stays the last pair the bisection ran for
             r = r_new
             packings, rotations, _ = _pack_hulls(hull_model, n_hulls, seed, r, voxel_size_nm,
@@ -581,6 +692,54 @@ def calibrate_packing(
             delta, blo, bhi = bisect(packings, rotations, r, wlo, whi, rnd + 1, tol)
             if (blo <= wlo and wlo > lo0) or (bhi >= whi and whi < hi0):
                 delta, _, _ = bisect(packings, rotations, r, lo0, hi0, rnd + 1, tol)
+    warnings = []
+    if delta - lo0 <= tol or hi0 - delta <= tol:
+        low = delta - lo0 <= tol
+        warnings.append({
+            "code": "delta_at_bracket_edge",
+            "message": (f"the closing magnitude delta = {delta:.3g} nm ended at the "
+                        f"{'lower' if low else 'upper'} end of its search range "
+                        f"[{lo0:g}, {hi0:g}] nm: the measured outline roughness is "
+                        f"{'at least as rough as the loosest' if low else 'smoother than the tightest'}"
+                        " closing tried, so delta is a bound, not a measurement"),
+            "delta_nm": float(delta), "edge": "low" if low else "high",
+            "bracket_nm": [lo0, hi0], "tolerance_nm": tol,
+            "gamma_measured": float(gamma_m)})
+        if low:  # gamma_O falls with delta: the loosest packing is the roughest reachable
+            g_low = float(np.mean(simulated_roughness(
+                packings, rotations, r, lo0, voxel_size_nm=voxel_size_nm, pixel_size_nm=px,
+                n_axes=int(n_axes), erosion=erosion, h_nm=r_hat, imaging=imaging, seed=seed,
+                caches=caches_for(packings, rotations, r))))
+            if gamma_m > g_low:
+                warnings.append({
+                    "code": "gamma_above_reachable",
+                    "message": (f"the measured outline roughness {gamma_m:.4f} is above what the "
+                                f"packing model reaches even without closing ({g_low:.4f} at "
+                                f"delta = {lo0:g} nm): the high-resolution outline is rougher "
+                                "than unions of spheres of this radius (a noisy or fringed edge?)"),
+                    "gamma_measured": float(gamma_m), "gamma_reachable_max": g_low,
+                    "delta_nm": lo0})
+        else:
+            g_high = min(e["gamma_simulated"] for e in trace)
+            if gamma_m < g_high:
+                warnings.append({
+                    "code": "gamma_below_reachable",
+                    "message": (f"the measured outline roughness {gamma_m:.4f} is below every "
+                                f"simulated one (lowest {g_high:.4f}, up to delta = "
+                                f"{max(e['delta_nm'] for e in trace):.3g} nm): the outline is "
+                                "smoother than any closing in the range"),
+                    "gamma_measured": float(gamma_m), "gamma_reachable_min": g_high,
+                    "delta_nm": max(e["delta_nm"] for e in trace)})
+    if converged is False:
+        last_update = [e for e in trace if e.get("step") == "r_update"][-1]
+        warnings.append({
+            "code": "r_sphere_not_converged",
+            "message": (f"the sphere radius did not settle in {int(max_outer)} updates "
+                        f"(last proposal {last_update['r_new_nm']:.3g} nm against "
+                        f"{float(r):.3g} nm used): r_sphere is uncertain by about that much"),
+            "r_sphere_nm": float(r), "r_new_nm": float(last_update["r_new_nm"]),
+            "relative_change": float(abs(last_update["r_new_nm"] - r) / r),
+            "r_tolerance": float(r_tolerance), "max_outer": int(max_outer)})
     return PackingParameters(
         r_sphere_nm=float(r), delta_nm=float(delta), n_scale=float(n_scale),
         gamma_measured=float(gamma_m), gamma_simulated=gamma_s,
@@ -590,4 +749,5 @@ def calibrate_packing(
         pixel_size_nm=float(px), max_iterations=int(max_iterations),
         stop_on_stall=bool(stop_on_stall), erosion=erosion, seed=seed,
         r_sphere_method=r_sphere_method, r_sphere_statistic=r_sphere_statistic,
-        r_sphere_estimate_nm=float(r_hat))
+        r_sphere_estimate_nm=float(r_hat), warnings=warnings, delta_statistic=delta_statistic,
+        concave_radius_measured_nm=float(concave_m) if np.isfinite(concave_m) else None)

@@ -13,7 +13,20 @@ other centre. As printed, ``p + (p - x)/2`` moves ``p`` *away* from ``x``, i.e.
 inwards, and ``p + (p - p')/4`` moves it away from its neighbour: both reduce
 overlap, which is the stated intent; the signs are implemented as printed.
 The loop ends after ``max_iterations`` (10,000) or when nothing moves.
-The sphere count is ``n = round(3 V / (4 pi r^3))`` (§2.4), V the hull volume.
+The sphere count is ``n = round(3 V / (4 pi r^3))`` (§2.4), V the volume of the
+voxels packed into.
+
+**Packing domain** (:func:`packing_domain`, ``count_rule``). The paper packs
+into the hull itself (``count_rule="paper"``): the boundary push keeps every
+centre at least ``r`` (measured: 1.19 r on average) inside, so the closed twin
+lies inside the hull and its silhouettes are smaller (measured 0.78-0.97 of the
+hull's projected area for 15-25 nm ellipsoids, r = 1-3 nm; docs/twins.md).
+The default ``count_rule="silhouette"`` packs into the hull grown by a margin
+``m = 0.25 r`` (:data:`SILHOUETTE_MARGIN_PER_RADIUS`, measured once) with the
+same count rule on the grown volume, so that the twin's projections match the hull's, which is what the LR
+images measure. The margin does not depend on ``delta``: the closing fills the
+valleys between the outer spheres but hardly moves their peaks, which make the
+silhouette (measured, docs/twins.md).
 
 Choices where the paper is silent (READING item 7):
 
@@ -68,6 +81,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from stereotwin.errors import ParameterError
+from stereotwin.twins.voxels import as_radius_table, offset_radius_table, voxelize_hull
 
 try:  # the fast, multi-threaded EDT (float32)
     import edt as _edt
@@ -141,6 +155,64 @@ class Packing:
             "summed_overlap_nm": float(ov.sum()),
             "update": self.update,
         }
+
+
+#: Packing-domain rules: ``"silhouette"`` (default, the hull grown by a margin so that the
+#: twin's projections match the hull's) and ``"paper"`` (the hull itself, §2.4).
+COUNT_RULES = ("silhouette", "paper")
+DEFAULT_COUNT_RULE = "silhouette"
+#: Margin of the silhouette rule in sphere radii, ``m = c r`` (measured once on ellipsoid
+#: hulls of 15-25 nm, r = 1-3 nm, delta = 0.3-2 nm: docs/twins.md).
+SILHOUETTE_MARGIN_PER_RADIUS = 0.25
+
+
+def check_count_rule(count_rule: str) -> str:
+    """Return ``count_rule`` or raise :class:`ParameterError` naming the valid ones."""
+    if count_rule not in COUNT_RULES:
+        raise ParameterError(f"count_rule must be one of {COUNT_RULES}, got {count_rule!r}")
+    return count_rule
+
+
+def domain_margin_nm(r_sphere_nm: float, hull_volume_nm3: float,
+                     count_rule: str = DEFAULT_COUNT_RULE) -> float:
+    """Margin (nm) by which the hull is grown before packing: 0 for ``"paper"``,
+    ``c r`` for ``"silhouette"`` (``c`` = :data:`SILHOUETTE_MARGIN_PER_RADIUS`), capped at
+    half the hull's volume-equivalent radius ``(3 V / 4 pi)^(1/3)`` (``hull_volume_nm3``)
+    for spheres as large as the particle. A size-dependent term ``c1 r / R`` was fitted and
+    dropped: within the noise of the measurement (docs/twins.md)."""
+    check_count_rule(count_rule)
+    if count_rule == "paper":
+        return 0.0
+    big_r = (3.0 * max(float(hull_volume_nm3), 0.0) / (4.0 * np.pi)) ** (1.0 / 3.0)
+    return float(min(SILHOUETTE_MARGIN_PER_RADIUS * float(r_sphere_nm), 0.5 * big_r))
+
+
+def packing_domain(radius, *, r_sphere_nm: float, voxel_size_nm: float,
+                   count_rule: str = DEFAULT_COUNT_RULE):
+    """Voxels the spheres are packed into, for a hull radius function.
+
+    Parameters
+    ----------
+    radius : callable or RadiusTable
+        The hull (``directions (..., 3) xyz -> radii_nm``).
+    r_sphere_nm, voxel_size_nm : float
+    count_rule : {"silhouette", "paper"}
+        See the module docstring.
+
+    Returns
+    -------
+    voxels : ndarray of bool, shape (nz, ny, nx)
+        The hull grown along its normals by ``margin_nm`` (:func:`offset_radius_table`),
+        voxelised like the hull (:func:`voxelize_hull`, star point at 0).
+    origin_nm : ndarray (3,)
+    margin_nm : float
+    """
+    table = as_radius_table(radius)
+    margin = domain_margin_nm(r_sphere_nm, table.volume_nm3(), count_rule)
+    if margin > 0:
+        table = offset_radius_table(table, margin)
+    vox, origin = voxelize_hull(table, voxel_size_nm=voxel_size_nm)
+    return vox, origin, float(margin)
 
 
 def sphere_count(volume_nm3: float, r_sphere_nm: float, n_scale: float = 1.0) -> int:

@@ -21,10 +21,11 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from stereotwin.config import SCENARIO_MAX_LENGTH_NM, SCENARIO_MAX_N_SCALE
 from stereotwin.errors import ParameterError
 
-MAX_N_SCALE = 10.0
-MAX_LENGTH_NM = 50.0
+MAX_N_SCALE = SCENARIO_MAX_N_SCALE
+MAX_LENGTH_NM = SCENARIO_MAX_LENGTH_NM
 
 
 def _opt_number(name, value, lo, hi, *, lo_open: bool):

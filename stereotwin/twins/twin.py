@@ -1,11 +1,15 @@
 """One digital twin: hull -> sphere packing -> closing -> descriptors (-> mesh).
 
 :func:`build_twin` chains :func:`~stereotwin.twins.voxels.voxelize_hull`,
-:func:`~stereotwin.twins.packing.pack_spheres` (``n = round(n_scale 3 V /
-(4 pi r^3))``, §2.4), :func:`~stereotwin.twins.closing.close_packing` and
-:func:`~stereotwin.twins.descriptors3d.describe_voxels`, timing each stage.
-The hull's distance transform is dropped before the closing so that the peak
-memory is that of the larger of the two stages, not their sum.
+:func:`~stereotwin.twins.packing.packing_domain` (the hull, grown by a margin under the
+default ``count_rule="silhouette"``), :func:`~stereotwin.twins.packing.pack_spheres`
+(``n = round(n_scale 3 V / (4 pi r^3))`` of the domain, §2.4),
+:func:`~stereotwin.twins.closing.close_packing`,
+:func:`~stereotwin.twins.closing.fill_cavities` (default) and
+:func:`~stereotwin.twins.descriptors3d.describe_voxels`, timing each stage, and
+compares the twin with its hull (:attr:`Twin.size_fidelity`). The domain's distance
+transform is dropped before the closing so that the peak memory is that of the larger
+of the two stages, not their sum.
 """
 
 from __future__ import annotations
@@ -16,9 +20,12 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from stereotwin.errors import ParameterError
-from stereotwin.twins.closing import close_packing
+from stereotwin.twins.closing import close_packing, fill_cavities as _fill_cavities
 from stereotwin.twins.descriptors3d import describe_voxels
-from stereotwin.twins.packing import Packing, hull_distance_vox, pack_spheres
+from stereotwin.twins.packing import (
+    DEFAULT_COUNT_RULE, Packing, check_count_rule, hull_distance_vox, pack_spheres,
+    packing_domain,
+)
 from stereotwin.twins.voxels import DEFAULT_VOXEL_SIZE_NM, as_radius_table, voxelize_hull
 
 
@@ -39,6 +46,13 @@ class Twin:
         ``volume_nm3``, ``surface_area_nm2``, ``specific_surface_per_nm``, ``sphericity``.
     hull_volume_nm3 : float
         Voxel-counted volume of the hull realisation.
+    size_fidelity : dict
+        The twin against its hull: ``count_rule``, ``margin_nm`` (hull growth before
+        packing), ``hull_volume_nm3``, ``volume_ratio`` (twin / hull),
+        ``projected_area_ratio`` (mean twin / mean hull silhouette area over the three
+        grid axes at the voxel size), ``cavities_filled`` (bool: the option),
+        ``n_cavities``, ``cavity_volume_nm3`` (volume added by the fill) and
+        ``cavity_surface_area_nm2`` (surface area it removed).
     timings_s : dict
         Wall time of each stage.
     hull_voxels, hull_origin_nm : optional
@@ -53,6 +67,7 @@ class Twin:
     descriptors: dict
     hull_volume_nm3: float
     timings_s: dict = field(default_factory=dict)
+    size_fidelity: dict = field(default_factory=dict)
     hull_voxels: np.ndarray | None = None
     hull_origin_nm: np.ndarray | None = None
 
@@ -81,6 +96,8 @@ def build_twin(
     keep_hull: bool = False,
     parallel: int = 1,
     packing_options: dict | None = None,
+    count_rule: str = DEFAULT_COUNT_RULE,
+    fill_cavities: bool = True,
 ) -> Twin:
     """Build one twin from a hull radius function.
 
@@ -96,6 +113,13 @@ def build_twin(
         Multiplies the sphere count of §2.4 (scenario analysis; 1 = paper).
     n_spheres : int, optional
         Explicit sphere count (overrides ``n_scale``).
+    count_rule : {"silhouette", "paper"}
+        Packing domain and count (:func:`~stereotwin.twins.packing.packing_domain`):
+        ``"silhouette"`` (default) grows the hull by a margin so that the twin's
+        projections match the hull's; ``"paper"`` packs into the hull itself (§2.4).
+    fill_cavities : bool
+        Fill enclosed voids of the closed twin (default; a TEM image cannot see them).
+        False keeps them (the paper's voxels as closed).
     seed : int or SeedSequence
         Randomness of the packing.
     max_iterations, stop_on_stall
@@ -115,35 +139,65 @@ def build_twin(
     """
     if not (r_sphere_nm > 0) or not (delta_nm >= 0):
         raise ParameterError("r_sphere_nm must be > 0 and delta_nm >= 0")
+    check_count_rule(count_rule)
+    v = float(voxel_size_nm)
     t = {}
     t0 = time.perf_counter()
     table = as_radius_table(radius)
-    hull, hull_origin = voxelize_hull(table, voxel_size_nm=voxel_size_nm)
+    hull, hull_origin = voxelize_hull(table, voxel_size_nm=v)
+    if count_rule == "paper":
+        domain, domain_origin, margin = hull, hull_origin, 0.0
+    else:
+        domain, domain_origin, margin = packing_domain(table, r_sphere_nm=r_sphere_nm,
+                                                       voxel_size_nm=v, count_rule=count_rule)
     t["voxelize"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    dist = hull_distance_vox(hull, parallel)
+    dist = hull_distance_vox(domain, parallel)
     t["hull_edt"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     packing = pack_spheres(
-        hull, voxel_size_nm=voxel_size_nm, r_sphere_nm=r_sphere_nm, n_spheres=n_spheres,
-        max_iterations=max_iterations, seed=seed, origin_nm=hull_origin, n_scale=n_scale,
+        domain, voxel_size_nm=v, r_sphere_nm=r_sphere_nm, n_spheres=n_spheres,
+        max_iterations=max_iterations, seed=seed, origin_nm=domain_origin, n_scale=n_scale,
         stop_on_stall=stop_on_stall, distance_vox=dist, parallel=parallel,
         **(packing_options or {}))
     t["pack"] = time.perf_counter() - t0
-    del dist
-    hull_volume = float(hull.sum()) * voxel_size_nm**3
+    del dist, domain
+    hull_volume = float(np.count_nonzero(hull)) * v**3
+    hull_proj = _axis_projection_areas(hull)
     if not keep_hull:
         hull = None
         hull_origin = None
     t0 = time.perf_counter()
     closed, origin = close_packing(packing.centres_nm, r_sphere_nm, delta_nm,
-                                   voxel_size_nm=voxel_size_nm, erosion=erosion,
-                                   parallel=parallel)
+                                   voxel_size_nm=v, erosion=erosion, parallel=parallel)
     t["close"] = time.perf_counter() - t0
+    n_cav = n_fill = 0
+    if fill_cavities:
+        t0 = time.perf_counter()
+        filled, n_fill, n_cav = _fill_cavities(closed)
+        t["fill_cavities"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    desc = describe_voxels(closed, voxel_size_nm)
+    if n_fill:
+        open_area = describe_voxels(closed, v)["surface_area_nm2"]
+        closed = filled
+    desc = describe_voxels(closed, v)
     t["descriptors"] = time.perf_counter() - t0
-    return Twin(voxels=closed, origin_nm=origin, voxel_size_nm=float(voxel_size_nm),
+    twin_proj = _axis_projection_areas(closed)
+    fidelity = {
+        "count_rule": count_rule, "margin_nm": margin, "hull_volume_nm3": hull_volume,
+        "volume_ratio": desc["volume_nm3"] / hull_volume,
+        "projected_area_ratio": float(twin_proj.sum() / hull_proj.sum()),
+        "cavities_filled": bool(fill_cavities), "n_cavities": int(n_cav),
+        "cavity_volume_nm3": float(n_fill) * v**3,
+        "cavity_surface_area_nm2": float(open_area - desc["surface_area_nm2"]) if n_fill
+        else 0.0,
+    }
+    return Twin(voxels=closed, origin_nm=origin, voxel_size_nm=v,
                 packing=packing, delta_nm=float(delta_nm), descriptors=desc,
                 hull_volume_nm3=hull_volume, timings_s=t, hull_voxels=hull,
-                hull_origin_nm=hull_origin)
+                hull_origin_nm=hull_origin, size_fidelity=fidelity)
+
+
+def _axis_projection_areas(voxels: np.ndarray) -> np.ndarray:
+    """Silhouette areas (voxel units) along the three grid axes, shape (3,)."""
+    return np.array([np.count_nonzero(voxels.any(axis=a)) for a in range(3)], dtype=float)

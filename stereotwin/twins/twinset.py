@@ -25,9 +25,12 @@ reproducible on its own:
   item 6). The hull (before packing) is projected in the same direction by
   the same code: the "hull model" series.
 * **Outputs** in ``out_dir``: ``twin_XXXX.glb`` (nm, metadata in glTF extras),
-  ``twins.json`` (records, parameters, scenario, histograms),
+  ``twins.json`` (records, parameters, scenario, histograms, summary),
   ``projections.png`` (measured vs hull vs packing: the paper's results
-  figure) and ``descriptors_3d.png`` (V, A, S, sphericity).
+  figure, KS to measured in the legends) and ``descriptors_3d.png`` (V, A, S,
+  sphericity, mean with bootstrap interval).
+* **Statistics**: :func:`stereotwin.twins.uncertainty.twinset_summary` of the
+  records (``TwinSet.summary``).
 """
 
 from __future__ import annotations
@@ -51,6 +54,7 @@ from stereotwin.twins.histograms import (
 from stereotwin.jsonable import to_jsonable
 from stereotwin.twins.mesh import DEFAULT_TRIANGLE_BUDGET
 from stereotwin.twins.scenario import Scenario
+from stereotwin.twins.uncertainty import twinset_summary
 from stereotwin.twins.voxels import DEFAULT_VOXEL_SIZE_NM
 
 #: The paper's low-resolution pixel size (§2.1), the default projection pixel size.
@@ -84,7 +88,13 @@ class TwinSet:
     voxel_size_nm, projection_pixel_size_nm : float
     out_dir : Path
     histograms : dict
-        ``{"projections": {...}, "descriptors_3d": {...}}`` (see :mod:`.histograms`).
+        ``{"projections": {...}, "descriptors_3d": {...}}`` (see :mod:`.histograms`);
+        projection histograms carry the KS distance of each model series to measured.
+    summary : dict
+        Bootstrap summary (:func:`stereotwin.twins.uncertainty.twinset_summary`): n
+        twins, mean and quartiles of V, A, S, sphericity and of the 2D descriptors with
+        95 % intervals, KS to measured per 2D descriptor with p-value and interval,
+        method, resamples ``B``, seed, warnings.
     figures : dict
         PNG paths.
     json_path : Path
@@ -101,6 +111,7 @@ class TwinSet:
     histograms: dict = field(default_factory=dict)
     figures: dict = field(default_factory=dict)
     json_path: Path | None = None
+    summary: dict = field(default_factory=dict)
 
     def column(self, key: str) -> np.ndarray:
         """Values of one record key over the twins, float array (None -> nan)."""
@@ -115,7 +126,7 @@ class TwinSet:
             "seed": self.seed, "count": self.count, "voxel_size_nm": self.voxel_size_nm,
             "projection_pixel_size_nm": self.projection_pixel_size_nm,
             "parameters": self.parameters, "scenario": self.scenario,
-            "records": self.records, "histograms": self.histograms,
+            "records": self.records, "histograms": self.histograms, "summary": self.summary,
             "figures": {k: Path(v).name for k, v in self.figures.items()},
         })
 
@@ -151,7 +162,9 @@ def _run_twin(spec: dict) -> dict:
     twin = build_twin(table, r_sphere_nm=spec["r_sphere_nm"], delta_nm=spec["delta_nm"],
                       voxel_size_nm=v, n_scale=spec["n_scale"], seed=s_pack,
                       max_iterations=spec["max_iterations"], stop_on_stall=spec["stop_on_stall"],
-                      erosion=spec["erosion"], keep_hull=True)
+                      erosion=spec["erosion"], keep_hull=True,
+                      count_rule=spec.get("count_rule", "silhouette"),
+                      fill_cavities=spec.get("fill_cavities", True))
     rng = np.random.default_rng(s_view)
     direction = random_direction(rng)
     offset = tuple(rng.uniform(-0.5, 0.5, size=2))
@@ -174,6 +187,16 @@ def _run_twin(spec: dict) -> dict:
         **twin.descriptors,
         **proj,
         **{f"hull_{k}": val for k, val in hproj.items()},
+        # size fidelity (docs/twins.md): twin / hull volume, mean projected area over the
+        # three grid axes, margin of the packing domain, cavities filled
+        "count_rule": twin.size_fidelity["count_rule"],
+        "packing_margin_nm": twin.size_fidelity["margin_nm"],
+        "volume_ratio_to_hull": twin.size_fidelity["volume_ratio"],
+        "projected_area_ratio_to_hull": twin.size_fidelity["projected_area_ratio"],
+        "cavities_filled": twin.size_fidelity["cavities_filled"],
+        "n_cavities": twin.size_fidelity["n_cavities"],
+        "cavity_volume_nm3": twin.size_fidelity["cavity_volume_nm3"],
+        "cavity_surface_area_nm2": twin.size_fidelity["cavity_surface_area_nm2"],
     }
     twin.hull_voxels = None
     if spec["write_glb"]:
@@ -232,6 +255,7 @@ def draw_twins(
     bins: int = 20,
     max_workers: int | None = None,
     model_name: str | None = None,
+    fill_cavities: bool = True,
 ) -> TwinSet:
     """Draw a set of twins and their comparison histograms (§3).
 
@@ -269,6 +293,9 @@ def draw_twins(
         Mesh and export each twin.
     bins : int
         Histogram bins.
+    fill_cavities : bool
+        Fill enclosed voids of each closed twin (default True; False keeps them).
+        The packing domain follows ``parameters.count_rule``.
 
     Returns
     -------
@@ -277,7 +304,11 @@ def draw_twins(
         ``specific_surface_per_nm``, ``sphericity``, ``area_nm2``,
         ``circumference_nm``, ``d_min_nm``, ``d_max_nm``, ``elongation`` (and
         ``hull_*`` counterparts, mesh descriptors, packing diagnostics, ``glb``,
-        ``timings_s``).
+        ``timings_s``, and the size fidelity: ``hull_volume_nm3``,
+        ``volume_ratio_to_hull``, ``projected_area_ratio_to_hull``, ``count_rule``,
+        ``packing_margin_nm``, ``cavities_filled``, ``n_cavities``,
+        ``cavity_volume_nm3``, ``cavity_surface_area_nm2``); ``summary`` holds the bootstrap intervals and KS distances
+        (:func:`~stereotwin.twins.uncertainty.twinset_summary`, B = 1000, seeded by ``seed``).
     """
     if isinstance(count, bool) or not isinstance(count, (int, np.integer)) or count < 1:
         raise ParameterError(f"count must be a positive integer, got {count!r}")
@@ -294,6 +325,9 @@ def draw_twins(
             raise ParameterError("scenario must be a Scenario (or its dict)")
         scenario.validate(voxel_size_nm)
         parameters = scenario.apply(parameters)
+    from stereotwin.twins.packing import check_count_rule
+
+    check_count_rule(parameters.count_rule)
     if parameters.r_sphere_nm < 2 * voxel_size_nm:
         raise ParameterError(
             f"r_sphere_nm = {parameters.r_sphere_nm} nm spans less than two voxels of "
@@ -311,7 +345,9 @@ def draw_twins(
     report = progress or (lambda info: None)
     params_dict = parameters.to_dict()
     params_small = {k: params_dict[k] for k in ("r_sphere_nm", "delta_nm", "n_scale",
-                                                "erosion", "stop_on_stall", "max_iterations")}
+                                                "erosion", "stop_on_stall", "max_iterations",
+                                                "count_rule")}
+    params_small["fill_cavities"] = bool(fill_cavities)
     scen = scenario.to_dict() if scenario is not None else None
     model = model_name or type(hull_model).__name__
 
@@ -326,6 +362,7 @@ def draw_twins(
             "r_sphere_nm": parameters.r_sphere_nm, "delta_nm": parameters.delta_nm,
             "n_scale": parameters.n_scale, "max_iterations": parameters.max_iterations,
             "stop_on_stall": parameters.stop_on_stall, "erosion": parameters.erosion,
+            "count_rule": parameters.count_rule, "fill_cavities": bool(fill_cavities),
             "pixel_size_nm": float(px), "kappa": int(kappa), "write_glb": bool(write_glb),
             "triangle_budget": int(triangle_budget), "out_dir": str(out), "model": model,
             "parameters": params_small, "scenario": scen,
@@ -361,21 +398,28 @@ def draw_twins(
     def col(key):
         return np.array([np.nan if r.get(key) is None else r[key] for r in records], float)
 
-    proj = comparison_histograms(
-        packing={k: col(k) for k in PROJECTION_KEYS},
-        hull={k: col(f"hull_{k}") for k in PROJECTION_KEYS},
-        measured=measured_desc, bins=bins)
-    h3 = histograms_3d({k: col(k) for k in KEYS_3D}, bins=bins)
+    packing_2d = {k: col(k) for k in PROJECTION_KEYS}
+    hull_2d = {k: col(f"hull_{k}") for k in PROJECTION_KEYS}
+    packing_3d = {k: col(k) for k in KEYS_3D}
+    # Bootstrap streams: SeedSequence(seed, spawn_key=(BOOTSTRAP_STREAM, .)), disjoint from the twins'.
+    summary = twinset_summary(packing_3d, packing_2d=packing_2d, hull_2d=hull_2d,
+                              measured_2d=measured_desc, seed=int(seed),
+                              units={k: u for k, (_, u) in {**PROJECTION_KEYS, **KEYS_3D}.items()})
+    proj = comparison_histograms(packing=packing_2d, hull=hull_2d, measured=measured_desc,
+                                 bins=bins, summary=summary)
+    h3 = histograms_3d(packing_3d, bins=bins, summary=summary)
+    level = f"{100 * summary['level']:g} % bootstrap intervals, B = {summary['resamples']}"
     figures = {
         "projections": plot_histograms(proj, out / "projections.png",
-                                       title="projected outlines (kappa = 128)"),
+                                       title=f"projected outlines (kappa = 128); KS to measured, {level}"),
         "descriptors_3d": plot_histograms(h3, out / "descriptors_3d.png",
-                                          title="3D descriptors of the twins"),
+                                          title=f"3D descriptors of {len(records)} twins; {level}"),
     }
     ts = TwinSet(records=records, parameters=params_dict, scenario=scen, seed=int(seed),
                  count=int(count), voxel_size_nm=float(voxel_size_nm),
                  projection_pixel_size_nm=float(px), out_dir=out,
-                 histograms={"projections": proj, "descriptors_3d": h3}, figures=figures)
+                 histograms={"projections": proj, "descriptors_3d": h3}, figures=figures,
+                 summary=summary)
     ts.json_path = out / "twins.json"
     ts.json_path.write_text(json.dumps(ts.to_dict(), indent=1))
     return ts

@@ -45,10 +45,11 @@ from typing import Callable
 
 import numpy as np
 
+from stereotwin.config import VOXEL_SIZE_NM
 from stereotwin.errors import ParameterError
 
 #: The paper's voxel side length (§3), equal to the HR pixel size.
-DEFAULT_VOXEL_SIZE_NM = 0.102
+DEFAULT_VOXEL_SIZE_NM = VOXEL_SIZE_NM
 
 
 def directions_xyz(theta: np.ndarray, phi: np.ndarray) -> np.ndarray:
@@ -182,6 +183,47 @@ class RadiusTable:
         r3 = np.clip(self.values_nm, 0.0, None) ** 3 / 3.0
         per_theta = r3.mean(axis=1) * 2.0 * np.pi
         return float(np.trapezoid(per_theta * np.sin(theta), theta))
+
+
+def offset_radius_table(table: RadiusTable, margin_nm: float, *,
+                        max_factor: float = 3.0) -> RadiusTable:
+    """The hull grown by ``margin_nm`` along its normals, as a radius table.
+
+    To first order in the margin, the normal offset of the surface ``r(u) u`` by ``m`` meets
+    the ray ``u`` at ``r(u) + m sqrt(1 + |grad_s r|^2 / r^2)`` (``grad_s`` the spherical
+    gradient, by central differences on the table; periodic in ``phi``, one-sided at the
+    poles). The factor is capped at ``max_factor`` (surface within ~70 degrees of the ray)
+    and radii below ``margin_nm`` use ``margin_nm`` in the ratio, so that grazing or empty
+    directions stay bounded. Cheaper than dilating the voxels by a distance transform (one
+    more voxelisation instead of one more EDT); for the hulls measured in docs/twins.md the
+    two voxel sets differ only on the rim (see there).
+
+    Parameters
+    ----------
+    table : RadiusTable
+    margin_nm : float
+        Offset ``m >= 0``, nm.
+
+    Returns
+    -------
+    RadiusTable, same grid.
+    """
+    m = float(margin_nm)
+    if not (m >= 0) or not np.isfinite(m):
+        raise ParameterError("margin_nm must be a finite number >= 0")
+    v = np.clip(np.asarray(table.values_nm, dtype=float), 0.0, None)
+    if m == 0:
+        return RadiusTable(values_nm=v.copy())
+    nt, nph = v.shape
+    dth = np.pi / (nt - 1)
+    dph = 2.0 * np.pi / nph
+    d_theta = np.gradient(v, dth, axis=0)
+    d_phi = (np.roll(v, -1, axis=1) - np.roll(v, 1, axis=1)) / (2.0 * dph)
+    sin = np.sin(np.linspace(0.0, np.pi, nt))[:, None]
+    g_phi = np.where(sin > 1e-9, d_phi / np.maximum(sin, 1e-9), 0.0)
+    rr = np.maximum(v, m)
+    factor = np.minimum(np.sqrt(1.0 + (d_theta**2 + g_phi**2) / rr**2), max_factor)
+    return RadiusTable(values_nm=v + m * factor)
 
 
 def as_radius_table(radius, *, n_theta: int = 181, n_phi: int = 360) -> RadiusTable:

@@ -95,18 +95,33 @@ def test_paper_method_uses_the_outline_estimate_and_records_the_trace():
     centres = rng.uniform(-2.5, 2.5, (30, 3))
     closed, _ = close_packing(centres, 1.6, 0.4, voxel_size_nm=V)
     masks = [(project_axis(closed, a), V) for a in range(3)]
-    meas = measure_highres(masks, statistic="weighted_mean")
+    meas = measure_highres(masks, statistic="weighted_mean_bounded")
     from stereotwin import outline as ol
 
     an = [ol.analyse_outline(m, px) for m, px in masks]
     w = np.concatenate([[ln - 1 for _, ln in a.runs] for a in an])
     rr = np.concatenate([a.run_radii_px * a.pixel_size_nm for a in an])
-    assert meas["r_sphere_nm"] == pytest.approx(np.sum(rr * w) / np.sum(w))  # paper's pooling
+    assert meas["r_sphere_nm"] == pytest.approx(np.sum(rr * w) / np.sum(w))  # #I = m, own runs
     assert measure_highres(masks)["r_sphere_nm"] == pytest.approx(np.median(rr))
+    # the literal print: clamped ends (no run through the start), no facet bound, #I = m
+    paper = measure_highres(masks, statistic="paper")["r_sphere_nm"]
+    lit_r, lit_w = [], []
+    for m, px in masks:
+        o = ol.trace_outline(m)
+        lab = ol.curvature_labels(o, 10, cyclic=False)
+        assert lab[0] == lab[-1] == 0  # o_i = o_1 for i < 1: the end vectors vanish
+        for start, length in ol.convex_runs(lab, cyclic=False):
+            if length >= 3:
+                try:
+                    lit_r.append(ol.fit_circle(o[start:start + length])[1] * px)
+                except ParameterError:  # collinear: no circle
+                    continue
+                lit_w.append(length - 1)
+    assert paper == pytest.approx(np.dot(lit_r, lit_w) / np.sum(lit_w))
     seen = []
     p = calibrate_packing(model, masks, n_hulls=1, n_axes=1, seed=0, voxel_size_nm=V,
                           max_iterations=50, delta_range_nm=(0.0, 1.6), tolerance_nm=0.2,
-                          progress=seen.append, r_sphere_statistic="weighted_mean")
+                          progress=seen.append, r_sphere_statistic="weighted_mean_bounded")
     assert p.r_sphere_nm == pytest.approx(meas["r_sphere_nm"])
     assert p.gamma_measured == pytest.approx(meas["gamma_measured"])
     trace = p.bisection_trace

@@ -31,7 +31,9 @@ def test_twins_reproducible_whatever_n_and_executor(tmp_path):
                    out_dir=tmp_path / "b", triangle_budget=2000)  # default process pool
     for ra, rb in zip(a.records[:2], b.records):
         for key in ("seed", "volume_nm3", "surface_area_nm2", "sphericity", "area_nm2",
-                    "d_min_nm", "elongation", "n_spheres"):
+                    "d_min_nm", "elongation", "n_spheres", "volume_ratio_to_hull",
+                    "projected_area_ratio_to_hull", "cavity_volume_nm3",
+                    "packing_margin_nm"):
             assert ra[key] == rb[key], key
     assert a.records[0]["seed"] == twin_seed(42, 0) != a.records[1]["seed"]
     assert a.records[0]["volume_nm3"] != a.records[1]["volume_nm3"]
