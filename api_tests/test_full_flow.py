@@ -46,6 +46,12 @@ def test_model_has_curves_parameters_and_provenance(client, lab_run):
     # the particle excluded by hand is not among the fit's inputs
     assert summary["excluded_particle_ids"] and summary["excluded_particle_ids"][0] not in lowres_input["particle_ids"]
     assert prov["code_version"] and prov["seeds"]["fit"] == 7
+    # what a user must know, gathered by the fit job: 60 steps are fewer than the default
+    codes = [w["code"] for w in model["warnings"]]
+    assert "fit_steps_below_default" in codes and summary["warnings"] == model["warnings"]
+    assert all(w["message"] and w["source"] in ("calibration", "fit", "segmentation") for w in model["warnings"])
+    assert [w for w in model["warnings"] if w["source"] == "calibration"] == [
+        dict(w, source="calibration") for w in model["packing"].get("warnings", [])]
 
 
 def test_descriptors_json_and_csv_agree(client, lab_run):

@@ -196,6 +196,7 @@ def test_review_shows_counts_reasons_and_saves_exclusion(flow):
         assert f"Particle {p['id']}: rejected" in tip.inner_text()
         reason_words = page.evaluate("(r) => import('/js/review.js').then((m) => m.reasonText(r))", p["reason"])
         assert reason_words in tip.inner_text() and reason_words
+    print(f"particles with an edge offset shown: {_check_edge_offsets(page, seg)} of {len(seg['particles'])}")
     screenshot(page, "03-review")
 
     # click: exclude the first accepted particle; the count drops and the API has it
@@ -230,6 +231,32 @@ def test_review_shows_counts_reasons_and_saves_exclusion(flow):
     screenshot(page, "04-review-excluded")
     flow["excluded"] = victim
     flow["lowres_accepted"] = final["accepted_ids"]
+
+
+EDGE_TEXT = re.compile(r"edge offset ([+−]?)(\d+\.\d\d) ± (\d+\.\d\d) px")
+
+
+def _check_edge_offsets(page, seg):
+    """Hover / focus text of a particle: its thickness-edge offset and uncertainty in px."""
+    words = page.evaluate("() => import('/js/review.js').then((m) => [m.edgeText({edge_offset_px: 0.4261, "
+                          "edge_uncertainty_px: 0.1}), m.edgeText({edge_offset_px: -1.5, edge_uncertainty_px: 0.25}), "
+                          "m.edgeText({edge_offset_px: null, edge_uncertainty_px: null})])")
+    assert words == ["edge offset +0.43 ± 0.10 px", "edge offset −1.50 ± 0.25 px", ""]
+    with_edge = [p for p in seg["particles"] if p.get("edge_offset_px") is not None]
+    assert with_edge, "the low-resolution default edge (thickness) reports an offset per particle"
+    for p in with_edge[:2]:  # the API's own numbers, on hover and on keyboard focus
+        for how in ("hover", "focus"):
+            getattr(page, how)(f"#review-figure [data-particle-id='{p['id']}']")
+            page.wait_for_function("(t) => document.getElementById('review-tooltip').textContent.startsWith(t)",
+                                   arg=f"Particle {p['id']}:", timeout=5_000)
+            m = EDGE_TEXT.search(page.inner_text("#review-tooltip"))
+            assert m, page.inner_text("#review-tooltip")
+            offset = (-1 if m.group(1) == "−" else 1) * float(m.group(2))
+            assert offset == pytest.approx(p["edge_offset_px"], abs=0.0051)
+            assert float(m.group(3)) == pytest.approx(p["edge_uncertainty_px"], abs=0.0051)
+            label = page.get_attribute(f"#review-figure [data-particle-id='{p['id']}']", "aria-label")
+            assert m.group(0) in label  # screen readers hear it too
+    return len(with_edge)
 
 
 def test_fit_from_the_page_progress_reaches_100(flow):
@@ -277,6 +304,12 @@ def test_fit_from_the_page_progress_reaches_100(flow):
     assert n_points == len(done["curves"]["total"]["values"]) > 1
     prov_lr = next(i for i in done["provenance"]["inputs"] if i["role"] == "lowres")
     assert flow["excluded"] not in prov_lr["particle_ids"]  # the exclusion made on the page reached the fit
+    # the model's warnings in words next to r_sphere and delta (40 steps: below the default, so at least one)
+    codes = [w["code"] for w in done["warnings"]]
+    assert "fit_steps_below_default" in codes
+    assert page.get_attribute("#model-summary", "data-warnings") == str(len(codes))
+    assert page.eval_on_selector_all("#model-warnings li", "ls => ls.map(l => l.dataset.code)") == codes
+    assert done["warnings"][codes.index("fit_steps_below_default")]["message"] in page.inner_text("#model-summary")
     screenshot(page, "06-fit-done")
     flow["model_id"] = model_id
 
@@ -316,7 +349,7 @@ def test_twins_histograms_figures_and_downloads(flow):
     # data rows: one per bin, the counts of the first series as in the JSON
     (g0, k0), names0 = next(iter(expected.items()))
     rows = page.eval_on_selector_all(
-        f"#histograms [data-group='{g0}'] figure[data-key='{k0}'] table tbody tr",
+        f"#histograms [data-group='{g0}'] figure[data-key='{k0}'] table.histogram-data tbody tr",
         "rs => rs.map(r => [...r.cells].map(c => c.textContent))")
     h0 = groups[g0][k0]
     assert len(rows) == len(h0["edges"]) - 1
@@ -339,6 +372,74 @@ def test_twins_histograms_figures_and_downloads(flow):
     assert open(dl.value.path(), "rb").read() == api.get(f"/api/v1/twinsets/{ts_id}/descriptors.csv").content
     screenshot(page, "07-results")
     flow["twinset_id"] = ts_id
+
+
+KS_TEXT = re.compile(r"^KS (\d\.\d\d) \[(\d\.\d\d), (\d\.\d\d)\], p = (\S+)$")
+UNITS_3D = {"volume_nm3": "nm³", "surface_area_nm2": "nm²", "specific_surface_per_nm": "1/nm", "sphericity": ""}
+
+
+def _number(text: str) -> float:
+    return float(text.replace("−", "-"))
+
+
+def test_results_show_ks_and_intervals(flow):
+    """Measured, hull and packing model together, each model with KS [interval] and p; the 3D
+    descriptors with mean and quartiles and their 95 % intervals, in their units."""
+    _need(flow, "twinset_id")
+    page, api, ts_id = flow["page"], flow["api"], flow["twinset_id"]
+    stats = api.get(f"/api/v1/twinsets/{ts_id}").json()["summary"]["statistics"]
+    hist = api.get(f"/api/v1/twinsets/{ts_id}/histograms.json").json()
+    assert stats["level"] == 0.95 and hist["projections"] and hist["descriptors_3d"]
+    note = page.inner_text("#histograms-note")
+    assert f"95 % bootstrap intervals (B = {stats['resamples']}" in note
+    assert page.locator("#histograms-note .stat-warnings li").count() == len(stats["warnings"])
+    for key, h in hist["projections"].items():
+        fig = page.locator(f"#histograms [data-group='projections'] figure[data-key='{key}']")
+        names = fig.locator("g.series").evaluate_all("gs => gs.map(g => g.dataset.series)")
+        assert names == ["measured", "hull model", "packing model"], (key, names)
+        # three colours and line styles: each series its own stroke
+        strokes = fig.locator("g.series polyline.outline").evaluate_all(
+            "ps => ps.map(p => getComputedStyle(p).stroke + ' ' + getComputedStyle(p).strokeDasharray)")
+        assert len(set(strokes)) == 3, strokes
+        for name in ("hull model", "packing model"):
+            ks = h["ks"][name]
+            assert ks == stats["projections"][key]["ks"][name]  # the histogram carries the summary's KS
+            assert ks["statistic"] is not None and None not in ks["ci"], (key, name, ks)
+            text = fig.locator(f".legend li[data-series='{name}'] .ks").inner_text()
+            m = KS_TEXT.match(text)
+            assert m, (key, name, text)
+            d, lo, hi, p = float(m.group(1)), float(m.group(2)), float(m.group(3)), float(m.group(4))
+            assert d == pytest.approx(ks["statistic"], abs=0.0051)
+            assert (lo, hi) == (pytest.approx(ks["ci"][0], abs=0.0051), pytest.approx(ks["ci"][1], abs=0.0051))
+            assert 0.0 <= lo <= hi <= 1.0
+            assert p == pytest.approx(ks["p_value"], rel=0.051, abs=1e-12)
+            # the same numbers in the folded KS table (screen readers: row and column headers)
+            row = fig.locator(f"table.ks-table tbody tr:has(th:text-is('{name}'))")
+            cells = row.locator("td").evaluate_all("cs => cs.map(c => c.textContent)")  # folded: not rendered
+            assert cells[0] == m.group(1) and cells[1] == f"{m.group(2)} – {m.group(3)}" and cells[2] == m.group(4)
+        assert "measured (n = " in fig.locator(".legend li[data-series='measured']").inner_text()
+    for key, h in hist["descriptors_3d"].items():
+        loc = stats["descriptors_3d"][key]
+        fig = page.locator(f"#histograms [data-group='descriptors_3d'] figure[data-key='{key}']")
+        table = fig.locator("table.location-table")
+        caption = table.locator("caption").inner_text()
+        header = table.locator("thead").inner_text()
+        assert "95 % interval" in header
+        if UNITS_3D[key]:
+            assert f"({UNITS_3D[key]})" in caption and f"value ({UNITS_3D[key]})" in header, (caption, header)
+        rows = table.locator("tbody tr").evaluate_all("rs => rs.map(r => [...r.cells].map(c => c.textContent))")
+        assert [r[0] for r in rows] == ["mean", "lower quartile", "median", "upper quartile"]
+        for (label, value, interval), stat in zip(rows, ("mean", "q25", "q50", "q75")):
+            lo_text, hi_text = interval.split(" – ")
+            for text, want in ((value, loc[stat]["value"]), (lo_text, loc[stat]["ci"][0]), (hi_text, loc[stat]["ci"][1])):
+                rel = 5.1e-3 if "e" in text else 6e-4  # plots.fmt: 4 significant digits, 3 in exponent form
+                assert _number(text) == pytest.approx(want, rel=rel), (key, label, text, want)
+            assert _number(lo_text) <= _number(hi_text)
+        # the mean, its interval and the quartiles drawn over the bars
+        assert fig.locator("g.location line.mean").count() == 1 and fig.locator("g.location line.quartile").count() == 3
+        assert fig.locator("g.location rect.mean-ci").count() == 1
+    page.locator("#histograms").scroll_into_view_if_needed()
+    screenshot(page.locator("#results-body"), "07b-results-statistics")
 
 
 def test_3d_viewer_draws_the_twins(flow):

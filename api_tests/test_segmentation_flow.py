@@ -78,6 +78,8 @@ def test_segmentation_particles_in_nm(lowres_segmentation):
         assert abs(r.mean() - r_eq) < 0.2 * r_eq
         assert p["descriptors"]["area_nm2"] == pytest.approx(p["area_nm2"], rel=0.15)
         assert p["descriptors"]["d_max_nm"] >= p["descriptors"]["d_min_nm"] > 0
+        # the default thickness edge: an outward offset of a few pixels with its standard error
+        assert 0 < p["edge_offset_px"] < 6 and 0 < p["edge_uncertainty_px"] < 2
     assert seg["provenance"]["inputs"][0]["sha256"] == image["sha256"]
     assert seg["provenance"]["code_version"]
 

@@ -125,6 +125,7 @@ def segmentation_public(conn: Connection, row, *, with_particles: bool = True) -
                 "overridden": p.override is not None, "reason": p.reason,
                 "centroid_px": [p.centroid_row, p.centroid_col], "area_nm2": p.area_nm2,
                 "radius_function_nm": p.radius_function_nm, "descriptors": p.descriptors,
+                "edge_offset_px": p.edge_offset_px, "edge_uncertainty_px": p.edge_uncertainty_px,
             })
         out["particles"] = plist
         out["accepted_ids"] = [p["id"] for p in plist if p["accepted"]]

@@ -46,6 +46,7 @@ from sqlalchemy import (
     Text,
     UniqueConstraint,
     func,
+    inspect,
     select,
     text,
 )
@@ -163,6 +164,9 @@ particles = Table(
     Column("area_nm2", Float, nullable=False),
     Column("radius_function_nm", JSON, nullable=True),
     Column("descriptors", JSON, nullable=True),
+    # v3: the thickness edge's outward offset from the Otsu edge and its standard error
+    Column("edge_offset_px", Float, nullable=True),
+    Column("edge_uncertainty_px", Float, nullable=True),
 )
 
 models = Table(
@@ -236,6 +240,15 @@ def _v2_queue_indexes(conn: Connection) -> None:
     conn.execute(text("CREATE INDEX ix_artefacts_owner ON artefacts (owner_type, owner_id)"))
 
 
+def _v3_particle_edges(conn: Connection) -> None:
+    # _v1_initial creates the tables as defined now, so a fresh database has these columns
+    # already; a database created before v3 gets them here.
+    present = {c["name"] for c in inspect(conn).get_columns("particles")}
+    for name in ("edge_offset_px", "edge_uncertainty_px"):
+        if name not in present:
+            conn.execute(text(f"ALTER TABLE particles ADD COLUMN {name} FLOAT"))
+
+
 @dataclass(frozen=True)
 class Migration:
     version: int
@@ -246,6 +259,7 @@ class Migration:
 MIGRATIONS: list[Migration] = [
     Migration(1, "initial schema", _v1_initial),
     Migration(2, "queue and lookup indexes", _v2_queue_indexes),
+    Migration(3, "particle edge offset and uncertainty", _v3_particle_edges),
 ]
 
 SCHEMA_VERSION = MIGRATIONS[-1].version

@@ -11,8 +11,15 @@ and meshes (GLB)::
 Without ``--lowres/--highres`` it makes fake TEM images with
 ``stereotwin.synthetic`` (so it runs on a fresh install). ``--token`` (or
 ``STEREOTWIN_API_TOKEN``) is sent as a bearer token. The defaults of ``--steps`` etc.
-are small, for a demonstration; use the paper's settings (``--steps 2000
---batch-size 512 --count 1000 --voxel-size-nm 0.102``) for real work.
+are small, for a demonstration; ``--science-defaults`` sends none of them, so that the
+service applies the science's defaults (``stereotwin.config``: 6,000 generator steps of
+batch 512, 0.102 nm voxels, 100 twins) for real work. The model's warnings (a
+calibration at a bracket edge, a short fit, a particle used despite a shape note) are
+printed and kept in ``summary.json``.
+
+``--local`` runs the same flow in this process, without a service, through
+:mod:`stereotwin.pipeline` (the functions the service's worker calls), and writes the
+descriptors (JSON, CSV), the figures, the meshes and ``summary.json`` the same way.
 
 The api_tests run this script against a live service (api_tests/test_full_flow.py).
 """
@@ -92,9 +99,20 @@ def synthetic_images(directory: Path) -> tuple[Path, Path]:
     return Path(lowres), Path(highres)
 
 
+def given(**values) -> dict:
+    """The parameters that were given (``None``: leave it to the service's default)."""
+    return {k: v for k, v in values.items() if v is not None}
+
+
+def print_warnings(warnings: list[dict]) -> None:
+    for w in warnings:
+        print(f"  warning ({w.get('source') or 'model'}, {w['code']}): {w['message']}", flush=True)
+
+
 def run(base_url: str, *, lowres: Path, highres: Path, out: Path, token: str | None = None,
-        steps: int = 60, batch_size: int = 128, n_calibration_hulls: int = 3, count: int = 4,
-        voxel_size_nm: float = 0.4, seed: int = 0, exclude_first: bool = True) -> dict:
+        steps: int | None = 60, batch_size: int | None = 128, n_calibration_hulls: int | None = 3,
+        count: int | None = 4, voxel_size_nm: float | None = 0.4, seed: int | None = 0,
+        exclude_first: bool = True) -> dict:
     """Run the flow; download the results into ``out``; return a summary dict."""
     out.mkdir(parents=True, exist_ok=True)
     headers = {"Authorization": f"Bearer {token}"} if token else {}
@@ -124,17 +142,18 @@ def run(base_url: str, *, lowres: Path, highres: Path, out: Path, token: str | N
             seg_lr = check(client.patch(f"/api/v1/segmentations/{seg_lr['id']}", json={"exclude": excluded}))
             print(f"  excluded particle {excluded[0]} by hand", flush=True)
 
-        params = {"steps": steps, "batch_size": batch_size, "n_calibration_hulls": n_calibration_hulls, "seed": seed,
-                  "voxel_size_nm": voxel_size_nm}
+        params = given(steps=steps, batch_size=batch_size, n_calibration_hulls=n_calibration_hulls, seed=seed,
+                       voxel_size_nm=voxel_size_nm)
         model = check(client.post("/api/v1/models", json={
             "lowres_segmentation_ids": [seg_lr["id"]], "highres_segmentation_ids": [seg_hr["id"]], "parameters": params}))
         wait(client, model["job"], "fit")
         model = check(client.get(f"/api/v1/models/{model['id']}"))
         print(f"  model {model['id']}: r_sphere = {model['r_sphere_nm']:.3f} nm, delta = {model['delta_nm']:.3f} nm",
               flush=True)
+        print_warnings(model.get("warnings") or [])
 
         twinset = check(client.post(f"/api/v1/models/{model['id']}/twinsets",
-                                    json={"count": count, "seed": seed, "voxel_size_nm": voxel_size_nm}))
+                                    json=given(count=count, seed=seed, voxel_size_nm=voxel_size_nm)))
         wait(client, twinset["job"], "twins")
         twinset = check(client.get(f"/api/v1/twinsets/{twinset['id']}"))
         base = f"/api/v1/twinsets/{twinset['id']}"
@@ -154,11 +173,68 @@ def run(base_url: str, *, lowres: Path, highres: Path, out: Path, token: str | N
             "excluded_particle_ids": excluded, "model_id": model["id"], "twinset_id": twinset["id"],
             "fit_job_id": model["job"]["id"], "twinset_job_id": twinset["job"]["id"],
             "r_sphere_nm": model["r_sphere_nm"], "delta_nm": model["delta_nm"],
+            "warnings": model.get("warnings") or [],
             "n_twins": descriptors["count"], "figures": twinset["figures"], "out": str(out),
         }
         (out / "summary.json").write_text(json.dumps(summary, indent=1))
         print(f"done: {descriptors['count']} twins, results in {out}", flush=True)
         return summary
+
+
+def run_local(*, lowres: Path, highres: Path, out: Path, steps: int | None = 60, batch_size: int | None = 128,
+              n_calibration_hulls: int | None = 3, count: int | None = 4, voxel_size_nm: float | None = 0.4,
+              seed: int | None = 0, exclude_first: bool = True, highres_parameters: dict | None = None) -> dict:
+    """The same flow in this process through :mod:`stereotwin.pipeline`; returns the summary dict."""
+    import csv
+
+    from stereotwin import intake, pipeline
+
+    out.mkdir(parents=True, exist_ok=True)
+
+    def progress(label):
+        def report(fraction, message=None, milestone=False):
+            if milestone or fraction >= 1.0:
+                print(f"  {label}: {100 * fraction:5.1f} %  {message or ''}", flush=True)
+        return report
+
+    lr_image, hr_image = intake.read_image(str(lowres)), intake.read_image(str(highres))
+    lr = pipeline.measure_lowres(lr_image.data, lr_image.pixel_size_nm, progress=progress("lowres segmentation"))
+    hr = pipeline.measure_highres(hr_image.data, hr_image.pixel_size_nm, progress=progress("highres segmentation"),
+                                  **(highres_parameters if highres_parameters is not None else {"edge": "local"}))
+    accepted = lr.segmentation.accepted_ids
+    print(f"  {len(accepted)} of {len(lr.segmentation.particles)} particles accepted; "
+          f"r_sphere = {hr.r_sphere_nm:.2f} nm", flush=True)
+    (out / "overlay.png").write_bytes(lr.overlay_png)
+    excluded = accepted[:1] if exclude_first else []
+    measured = lr.radial.select([i for i in accepted if i not in excluded])
+    fit, calibration = pipeline.split_model_parameters(given(
+        steps=steps, batch_size=batch_size, n_calibration_hulls=n_calibration_hulls, seed=seed,
+        voxel_size_nm=voxel_size_nm))
+    fitted = pipeline.fit_model(measured, [(hr.mask, hr.pixel_size_nm)], fit=fit, calibration=calibration,
+                                input_warnings=hr.warnings, progress=progress("fit"))
+    print(f"  model: r_sphere = {fitted.packing.r_sphere_nm:.3f} nm, delta = {fitted.packing.delta_nm:.3f} nm",
+          flush=True)
+    print_warnings(fitted.warnings)
+    twin_set = pipeline.draw_twin_set(fitted.hull, fitted.packing, out_dir=out / "twins", measured=measured,
+                                      progress=progress("twins"),
+                                      **given(count=count, seed=seed, voxel_size_nm=voxel_size_nm))
+    fields = ["index", "seed", "volume_nm3", "surface_area_nm2", "specific_surface_per_nm", "sphericity",
+              "area_nm2", "circumference_nm", "d_min_nm", "d_max_nm", "elongation"]
+    data = [{k: r.get(k) for k in fields} for r in twin_set.records]
+    (out / "descriptors.json").write_text(json.dumps({"fields": fields, "data": data, "count": len(data)}, indent=1))
+    with open(out / "descriptors.csv", "w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=fields, lineterminator="\n")
+        writer.writeheader()
+        writer.writerows(data)
+    (out / "histograms.json").write_text(json.dumps(twin_set.to_dict()["histograms"], indent=1))
+    summary = {
+        "excluded_particle_ids": excluded, "r_sphere_nm": fitted.packing.r_sphere_nm,
+        "delta_nm": fitted.packing.delta_nm, "warnings": fitted.warnings, "n_twins": len(data),
+        "figures": sorted(twin_set.figures), "out": str(out),
+    }
+    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    print(f"done: {len(data)} twins, results in {out}", flush=True)
+    return summary
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -174,16 +250,25 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--count", type=int, default=4)
     p.add_argument("--voxel-size-nm", type=float, default=0.4, help="of the packing calibration and the twins")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--science-defaults", action="store_true",
+                   help="send no fit or twin parameter: the service's (the science's) defaults apply")
+    p.add_argument("--local", action="store_true", help="run in this process through stereotwin.pipeline")
     args = p.parse_args(argv)
+    if args.science_defaults:
+        args.steps = args.batch_size = args.n_calibration_hulls = args.count = args.voxel_size_nm = None
     with tempfile.TemporaryDirectory() as tmp:
         lowres, highres = args.lowres, args.highres
         if lowres is None or highres is None:
             fake_lr, fake_hr = synthetic_images(Path(tmp))
             lowres, highres = lowres or fake_lr, highres or fake_hr
+        settings = dict(out=args.out, steps=args.steps, batch_size=args.batch_size,
+                        n_calibration_hulls=args.n_calibration_hulls, count=args.count,
+                        voxel_size_nm=args.voxel_size_nm, seed=args.seed)
         try:
-            run(args.base_url, lowres=lowres, highres=highres, out=args.out, token=args.token, steps=args.steps,
-                batch_size=args.batch_size, n_calibration_hulls=args.n_calibration_hulls, count=args.count,
-                voxel_size_nm=args.voxel_size_nm, seed=args.seed)
+            if args.local:
+                run_local(lowres=lowres, highres=highres, **settings)
+            else:
+                run(args.base_url, lowres=lowres, highres=highres, token=args.token, **settings)
         except FlowError as exc:
             print(f"error: {exc}", file=sys.stderr)
             return 1

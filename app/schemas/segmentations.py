@@ -11,8 +11,17 @@ class SegmentationCreate(BaseModel):
     image_id: str
     parameters: dict = Field(
         default_factory=dict,
-        description="Keyword arguments of stereotwin.segmentation.segment_lowres (lowres images only).",
+        description="Keyword arguments of stereotwin.segmentation.segment_lowres (lowres images) or "
+                    "segment_highres (highres images); what is left out takes the segmenter's default "
+                    "(GET /api/v1/segmentations/defaults lists them).",
     )
+
+
+class SegmentationDefaults(BaseModel):
+    """The segmenters' keyword defaults, read from their signatures (stereotwin.config)."""
+
+    lowres: dict = Field(description="stereotwin.segmentation.segment_lowres")
+    highres: dict = Field(description="stereotwin.segmentation.segment_highres")
 
 
 class SegmentationOverride(BaseModel):
@@ -30,6 +39,10 @@ class ParticlePublic(BaseModel):
     reason: str | None
     centroid_px: list[float] = Field(description="[row, col] in pixels.")
     area_nm2: float
+    edge_offset_px: float | None = Field(
+        None, description="Thickness edge: outward offset of the outline from the Otsu edge, pixels.")
+    edge_uncertainty_px: float | None = Field(
+        None, description="Thickness edge: standard error of that offset, pixels.")
     radius_function_nm: list[float] | None = Field(None, description="r(phi_i) at kappa = 128 angles, nm.")
     descriptors: dict | None = Field(None, description="2D descriptors in nm (stereotwin.descriptors2d.describe_nm).")
 
@@ -44,6 +57,10 @@ class SegmentationPublic(BaseModel):
     summary: dict | None
     r_sphere_nm: float | None = Field(None, description="High-resolution images: sphere radius from the outline.")
     roughness: float | None = Field(None, description="High-resolution images: outline roughness gamma_O.")
+    warnings: list[dict] = Field(
+        default_factory=list,
+        description="The segmenter's notes (e.g. a high-resolution main particle used although not "
+                    "star-shaped), each with 'code', 'message' and its numbers (summary.warnings).")
     particles: list[ParticlePublic] | None = None
     accepted_ids: list[int] | None = None
     overlay_url: str

@@ -31,6 +31,18 @@ def test_upgrade_from_an_older_version(tmp_path):
     assert "ix_jobs_state_run_after" in indexes
 
 
+def test_v3_adds_the_particle_edge_columns_to_an_older_database(tmp_path):
+    db = Database(f"sqlite:///{tmp_path / 'c.db'}")
+    migrate(db, target=2)
+    with db.write() as conn:  # a database made before v3 had no edge columns
+        conn.execute(text("ALTER TABLE particles DROP COLUMN edge_offset_px"))
+        conn.execute(text("ALTER TABLE particles DROP COLUMN edge_uncertainty_px"))
+    assert migrate(db) == list(range(3, SCHEMA_VERSION + 1))
+    with db.read() as conn:
+        columns = {r[1] for r in conn.execute(text("PRAGMA table_info('particles')"))}
+    assert {"edge_offset_px", "edge_uncertainty_px"} <= columns
+
+
 def test_migrations_are_ordered_and_numbered():
     assert [m.version for m in MIGRATIONS] == list(range(1, len(MIGRATIONS) + 1))
 

@@ -59,17 +59,42 @@ function onProgress(p) {
   }
 }
 
+const WARNING_SOURCES = { calibration: 'Packing calibration', fit: 'Hull fit', segmentation: 'High-resolution segmentation' };
+
+/** Which of r_sphere / delta a warning is about (by its code), to mark the value itself. */
+function concerns(w) {
+  if (/^r_sphere/.test(w.code)) return 'r_sphere';
+  if (/^(delta|gamma)_/.test(w.code)) return 'delta';
+  return null;
+}
+
+/** The model's warnings in words (ModelPublic.warnings: code, message, source, numbers). */
+function warningList(warnings) {
+  return el('ul', { class: 'warnings', id: 'model-warnings' }, ...warnings.map((w) => el('li', {
+    dataset: { code: w.code, source: w.source || '' },
+    style: 'color: var(--warn)',
+    text: `${WARNING_SOURCES[w.source] || 'Note'}: ${w.message}`,
+  })));
+}
+
 function showSummary(m) {
   const dl = document.getElementById('model-summary');
   dl.replaceChildren();
+  const warnings = m.warnings || [];
+  const flagged = (what) => (warnings.some((w) => concerns(w) === what) ? ' (see the warning below)' : '');
   const rows = [
     ['Model', m.id],
     ['State', m.status],
-    ['Sphere radius r_sphere', m.r_sphere_nm != null ? `${fmt(m.r_sphere_nm)} nm` : '–'],
-    ['Closing magnitude delta', m.delta_nm != null ? `${fmt(m.delta_nm)} nm` : '–'],
+    ['Sphere radius r_sphere', m.r_sphere_nm != null ? `${fmt(m.r_sphere_nm)} nm${flagged('r_sphere')}` : '–'],
+    ['Closing magnitude delta', m.delta_nm != null ? `${fmt(m.delta_nm)} nm${flagged('delta')}` : '–'],
     ['Steps × batch', `${m.parameters.steps} × ${m.parameters.batch_size}`],
   ];
   for (const [k, v] of rows) dl.append(el('dt', { text: k }), el('dd', { text: v }));
+  dl.dataset.warnings = String(warnings.length);
+  if (warnings.length) {
+    dl.append(el('dt', { text: warnings.length === 1 ? 'Warning' : `Warnings (${warnings.length})` }),
+      el('dd', {}, warningList(warnings)));
+  }
 }
 
 /** Follow model `m` (a ModelPublic) until its fit ends. */

@@ -23,7 +23,9 @@ export function updateModels(models, selectId) {
   const ok = models.filter((m) => m.status === 'succeeded');
   if (!ok.length) return;
   select.replaceChildren(...ok.map((m) => el('option', {
-    value: m.id, text: `${m.id} (${m.parameters.steps} steps, r_sphere ${fmt(m.r_sphere_nm)} nm)`,
+    value: m.id,
+    text: `${m.id} (${m.parameters.steps} steps, r_sphere ${fmt(m.r_sphere_nm)} nm, delta ${fmt(m.delta_nm)} nm`
+      + `${(m.warnings || []).length ? `, ${m.warnings.length} warning${m.warnings.length > 1 ? 's' : ''}` : ''})`,
   })));
   if (ok.some((m) => m.id === keep)) select.value = keep;
   listTwinsets(select.value);
@@ -46,9 +48,34 @@ async function listTwinsets(modelId) {
   }
 }
 
-function renderHistograms(hist) {
+/** Where the intervals come from, in words, and the statistics' own warnings (few samples, ...). */
+function renderStatisticsNote(stats) {
+  const box = document.getElementById('histograms-note');
+  box.replaceChildren();
+  if (!stats) {
+    box.append(el('p', { class: 'hint', text: 'This twin set has no bootstrap statistics (drawn before they were recorded).' }));
+    return;
+  }
+  const pct = `${Number((100 * (stats.level ?? 0.95)).toPrecision(3))} %`;
+  box.append(el('p', {
+    class: 'hint',
+    text: `Intervals are ${pct} bootstrap intervals (B = ${stats.resamples}, seed ${stats.seed}): the 3D descriptors `
+      + `resample the ${stats.n_twins} twins; the KS distances resample the ${stats.n_measured ?? 0} measured particles `
+      + 'and the model projections. KS is the two-sample Kolmogorov-Smirnov distance of a model to the measured particles.',
+  }));
+  const warnings = stats.warnings || [];
+  if (warnings.length) {
+    box.append(el('details', { class: 'stat-warnings', dataset: { count: String(warnings.length) } },
+      el('summary', { text: `${warnings.length} note${warnings.length > 1 ? 's' : ''} on these statistics` }),
+      el('ul', {}, ...warnings.map((w) => el('li', { dataset: { code: w.code }, text: w.message })))));
+  }
+}
+
+function renderHistograms(hist, stats) {
   const box = document.getElementById('histograms');
   box.replaceChildren();
+  renderStatisticsNote(stats);
+  const level = stats?.level ?? 0.95;
   // {projections: {key: hist}, descriptors_3d: {key: hist}}, or a flat {key: hist}
   const groups = Object.values(hist).every((v) => v && v.edges) ? { histograms: hist } : hist;
   for (const [group, hists] of Object.entries(groups)) {
@@ -56,7 +83,14 @@ function renderHistograms(hist) {
     const section = el('section', { class: 'hist-group', dataset: { group } },
       el('h4', { text: GROUP_TITLES[group] || group }));
     const grid = el('div', { class: 'hist-grid' });
-    for (const [key, h] of Object.entries(hists)) if (h && h.edges) grid.append(histogramFigure(key, h));
+    for (const [key, h] of Object.entries(hists)) {
+      if (!h || !h.edges) continue;
+      const st = stats?.[group]?.[key] || null;
+      let shown = h;
+      // the 3D locations: from the histogram (newer sets) or from the summary's statistics
+      if (group === 'descriptors_3d' && !h.location && st && st.mean) shown = { ...h, location: { 'packing model': st } };
+      grid.append(histogramFigure(key, shown, { stats: st, level }));
+    }
     section.append(grid);
     box.append(section);
   }
@@ -125,20 +159,41 @@ async function showTwin(index) {
   }
 }
 
+/** The warnings of the twin set's model (r_sphere, delta, fit), in words, under the title. */
+async function showModelWarnings(modelId, after) {
+  document.getElementById('results-model-warnings')?.remove();
+  let model;
+  try {
+    model = await api(`/api/v1/models/${modelId}`);
+  } catch (e) {
+    return;
+  }
+  const warnings = model.warnings || [];
+  if (!warnings.length) return;
+  const box = el('div', { id: 'results-model-warnings', class: 'warnings', dataset: { count: String(warnings.length) } },
+    el('p', { text: `Model ${modelId}: r_sphere ${fmt(model.r_sphere_nm)} nm, delta ${fmt(model.delta_nm)} nm, with `
+      + `${warnings.length === 1 ? 'a warning' : `${warnings.length} warnings`}:` }),
+    el('ul', {}, ...warnings.map((w) => el('li', { dataset: { code: w.code }, style: 'color: var(--warn)', text: w.message }))));
+  document.getElementById('results-model-warnings')?.remove(); // a later call may have come first
+  after.after(box);
+}
+
 export async function showTwinset(id) {
   const ts = await api(`/api/v1/twinsets/${id}`);
   twinset = ts;
   const body = document.getElementById('results-body');
   body.hidden = false;
   body.dataset.twinsetId = ts.id;
-  document.getElementById('results-title').textContent = `Twin set ${ts.id} (${ts.count} twins from model ${ts.model_id})`;
+  const title = document.getElementById('results-title');
+  title.textContent = `Twin set ${ts.id} (${ts.count} twins from model ${ts.model_id})`;
+  showModelWarnings(ts.model_id, title);
   renderDownloads(ts);
   const [hist, desc] = await Promise.all([
     api(`/api/v1/twinsets/${ts.id}/histograms.json`),
     api(`/api/v1/twinsets/${ts.id}/descriptors.json`),
   ]);
   descriptors = desc.data;
-  renderHistograms(hist);
+  renderHistograms(hist, ts.summary?.statistics || null);
   renderFigures(ts);
   const picker = document.getElementById('twin-picker');
   picker.replaceChildren(...descriptors.map((d) => el('option', { value: String(d.index), text: `twin ${d.index}` })));

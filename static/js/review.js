@@ -40,8 +40,23 @@ export function changedByHand(p) {
   return p.accepted !== p.auto_accepted;
 }
 
-function describe(p) {
-  const area = `${p.area_nm2.toFixed(1)} nm²`;
+/**
+ * The thickness edge of a particle in words: its outward offset from the Otsu edge with the
+ * standard error, in px ("edge offset +0.42 ± 0.10 px"); '' when the segmenter recorded none.
+ */
+export function edgeText(p) {
+  const off = p.edge_offset_px;
+  if (off === null || off === undefined || !Number.isFinite(off)) return '';
+  const unc = p.edge_uncertainty_px;
+  const sign = off > 0 ? '+' : off < 0 ? '−' : '';
+  const pm = Number.isFinite(unc) ? ` ± ${unc.toFixed(2)}` : '';
+  return `edge offset ${sign}${Math.abs(off).toFixed(2)}${pm} px`;
+}
+
+/** What hover and focus say about a particle: decision, reason, area, edge offset. */
+export function describe(p) {
+  const edge = edgeText(p);
+  const area = `${p.area_nm2.toFixed(1)} nm²${edge ? `, ${edge}` : ''}`;
   if (p.accepted) {
     const why = changedByHand(p) ? ` (included by hand; the segmenter rejected it: ${reasonText(p.reason)})` : '';
     return `Particle ${p.id}: accepted${why}, ${area}`;

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import io
 import time
 
@@ -52,3 +53,22 @@ def segmentation_input(conn: Connection, seg_id: str) -> dict:
             "pixel_size_nm": img.pixel_size_nm, "kind": seg.kind}
 
 
+@contextlib.contextmanager
+def pipeline_callbacks(ctx, lo: float = 0.0, hi: float = 1.0):
+    """The ``progress`` and ``should_stop`` keywords of a :mod:`stereotwin.pipeline` call.
+
+    The pipeline's fraction ``f`` becomes the job's ``lo + (hi - lo) f`` (a stage's start,
+    ``milestone=True``, is written even under the rate limit); ``should_stop`` is the job's.
+    A :class:`stereotwin.pipeline.Stopped` raised inside the block becomes
+    :class:`worker.runner.JobInterrupted` (released, cancelled or dropped by the runner).
+    """
+    from stereotwin.pipeline import Stopped
+    from worker.runner import JobInterrupted
+
+    def progress(fraction: float, message: str | None = None, *, milestone: bool = False) -> None:
+        ctx.progress(lo + (hi - lo) * float(fraction), message, force=milestone)
+
+    try:
+        yield {"progress": progress, "should_stop": ctx.should_stop}
+    except Stopped:
+        raise JobInterrupted() from None

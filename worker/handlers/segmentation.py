@@ -1,16 +1,12 @@
 """``segmentation`` jobs: segment a stored image and describe its particles.
 
-Low resolution: :func:`stereotwin.segmentation.segment_lowres`, the radius function
-of every particle (:func:`stereotwin.radial.radius_functions`, base resolution, kept
-as ``radial.npz`` for the fit), its kappa = 128 resampling in nm and the 2D
-descriptors in nm (:func:`stereotwin.descriptors2d.describe_nm`), and the overlay PNG.
-Radius functions are computed for rejected particles too, so that a person can
-include one later without a new segmentation.
-
-High resolution: :func:`stereotwin.segmentation.segment_highres` (the main particle's
-mask, kept as ``mask.npz`` for the packing calibration) and
-:func:`stereotwin.outline.analyse_outline` (``r_sphere_nm`` and the roughness
-``gamma_O``).
+Loads the image, calls :func:`stereotwin.pipeline.measure_lowres` or
+:func:`~stereotwin.pipeline.measure_highres` with the segmentation's parameters, and stores
+what it returns: ``radial.npz`` (every particle's radius function at the base resolution,
+rejected ones too, so that a person can include one later; the fit reads it),
+``labels.npz``, ``overlay.png``, for a high-resolution image ``mask.npz`` (the main
+particle, for the packing calibration), one row per particle (kappa = 128 radius function
+and 2D descriptors in nm) and the summary (with the segmenter's ``warnings``).
 """
 
 from __future__ import annotations
@@ -20,16 +16,16 @@ from sqlalchemy import delete, update
 
 from app import crud
 from app.schema import particles, segmentations
-from stereotwin.jsonable import to_jsonable
-from worker.handlers.common import load_artefact_path, npz_bytes, provenance, record_all
+from worker.handlers.common import (load_artefact_path, npz_bytes, pipeline_callbacks, provenance,
+                                    record_all)
 from worker.runner import JobContext, JobOutcome
 
-KAPPA_PUBLIC = 128
+# The measurement takes this part of the job's progress (before: reading; after: saving).
+MEASURE_SHARE = (0.15, 0.95)
 
 
 def run(ctx: JobContext) -> JobOutcome:
-    from stereotwin import descriptors2d, intake, outline, radial
-    from stereotwin import segmentation as seglib
+    from stereotwin import intake, pipeline
 
     seg_id = ctx.params["segmentation_id"]
     with ctx.services.db.read() as conn:
@@ -40,52 +36,33 @@ def run(ctx: JobContext) -> JobOutcome:
     tem = intake.read_image(str(path), pixel_size_nm=image.pixel_size_nm, max_pixels=ctx.settings.max_image_pixels)
     px = float(image.pixel_size_nm)
     ctx.check()
-    ctx.progress(0.15, f"segmenting ({seg.kind})", force=True)
     params = dict(seg.parameters or {})
-    summary: dict = {"kind": seg.kind, "pixel_size_nm": px}
-    r_sphere_nm = gamma = None
+    measure = pipeline.measure_lowres if seg.kind == "lowres" else pipeline.measure_highres
+    with pipeline_callbacks(ctx, *MEASURE_SHARE) as callbacks:
+        result = measure(tem.data, px, **callbacks, **params)
+
     files = []
-    if seg.kind == "lowres":
-        result = seglib.segment_lowres(tem.data, px, **params)
-    else:
-        mask, result = seglib.segment_highres(tem.data, px, **params)
-        ctx.check()
-        ctx.progress(0.5, "analysing the outline", force=True)
-        analysis = outline.analyse_outline(mask, px)
-        r_sphere_nm, gamma = float(analysis.r_sphere_nm), float(analysis.roughness)
-        summary.update(main_id=result.main_id, r_sphere_nm=r_sphere_nm, roughness=gamma,
-                       n_convex_runs=len(analysis.runs))
-        files.append(("mask.npz", ctx.store_bytes(npz_bytes(mask=np.asarray(mask, bool), pixel_size_nm=np.float64(px)), ".npz"),
+    r_sphere_nm = gamma = None
+    if seg.kind == "highres":
+        r_sphere_nm, gamma = result.r_sphere_nm, result.roughness
+        files.append(("mask.npz", ctx.store_bytes(npz_bytes(mask=result.mask, pixel_size_nm=np.float64(px)), ".npz"),
                       "application/octet-stream"))
-    ctx.check()
-    ids = [p.id for p in result.particles]
-    ctx.progress(0.6, f"radius functions of {len(ids)} particles", force=True)
-    rset = radial.radius_functions(result.labels, ids=ids, pixel_size_nm=px)
-    r_nm = rset.sample(KAPPA_PUBLIC) * px if ids else np.zeros((0, KAPPA_PUBLIC))
-    desc = descriptors2d.describe_nm(r_nm) if ids else {}
-    ctx.check()
-    ctx.progress(0.8, "overlay", force=True)
-    overlay = seglib.overlay_png(tem.data, result)
     radial_path = ctx.scratch_dir / "radial.npz"
-    rset.save(radial_path)
+    result.radial.save(radial_path)
     files += [
-        ("overlay.png", ctx.store_bytes(overlay, ".png"), "image/png"),
+        ("overlay.png", ctx.store_bytes(result.overlay_png, ".png"), "image/png"),
         ("radial.npz", ctx.store_file(radial_path, ".npz"), "application/octet-stream"),
-        ("labels.npz", ctx.store_bytes(npz_bytes(labels=result.labels), ".npz"), "application/octet-stream"),
+        ("labels.npz", ctx.store_bytes(npz_bytes(labels=result.segmentation.labels), ".npz"),
+         "application/octet-stream"),
     ]
-    rows = []
-    for i, p in enumerate(result.particles):
-        rows.append({
-            "segmentation_id": seg_id, "particle_id": int(p.id), "accepted": bool(p.auto_accepted),
-            "reason": p.auto_reason, "override": None,
-            "centroid_row": float(p.centroid_px[0]), "centroid_col": float(p.centroid_px[1]),
-            "area_nm2": float(p.area_nm2),
-            "radius_function_nm": [round(float(x), 5) for x in r_nm[i]],
-            "descriptors": to_jsonable({k: np.asarray(v)[i] for k, v in desc.items()}),
-        })
-    summary.update(n_particles=len(rows), n_accepted=sum(r["accepted"] for r in rows),
-                   threshold=float(result.threshold), polarity=result.polarity,
-                   segmenter_parameters=to_jsonable(result.parameters))
+    rows = [{
+        "segmentation_id": seg_id, "particle_id": p["id"], "accepted": p["accepted"], "reason": p["reason"],
+        "override": None, "centroid_row": p["centroid_px"][0], "centroid_col": p["centroid_px"][1],
+        "area_nm2": p["area_nm2"], "radius_function_nm": [round(float(x), 5) for x in p["radius_function_nm"]],
+        "descriptors": p["descriptors"], "edge_offset_px": p["edge_offset_px"],
+        "edge_uncertainty_px": p["edge_uncertainty_px"],
+    } for p in result.particles()]
+    summary = result.summary()
     prov = provenance(
         ctx,
         inputs=[{"image_id": image.id, "sha256": image.sha256, "pixel_size_nm": px,

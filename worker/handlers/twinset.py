@@ -1,4 +1,4 @@
-"""``twinset`` jobs: draw digital twins from a fitted model (:func:`stereotwin.twins.draw_twins`).
+"""``twinset`` jobs: draw digital twins from a fitted model (:func:`stereotwin.pipeline.draw_twin_set`).
 
 A scenario (``n_scale``, ``r_sphere_nm``, ``delta_nm``) replaces the calibrated packing
 parameters it names (:class:`stereotwin.twins.Scenario`); the rest stay as calibrated.
@@ -9,7 +9,6 @@ model's low-resolution particles (the same radius functions the fit saw).
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 from sqlalchemy import delete, update
@@ -17,14 +16,14 @@ from sqlalchemy import delete, update
 from app import crud
 from app.schema import twins, twinsets
 from stereotwin.jsonable import to_jsonable
-from worker.handlers.common import load_artefact_path, provenance, record_all, segmentation_input
-from worker.handlers.fit import StagedProgress, load_measured
+from worker.handlers.common import (load_artefact_path, pipeline_callbacks, provenance, record_all,
+                                    segmentation_input)
+from worker.handlers.fit import load_measured
 from worker.runner import JobContext, JobOutcome
 
 
 def run(ctx: JobContext) -> JobOutcome:
-    from stereotwin.hull import HullModel
-    from stereotwin.twins import PackingParameters, draw_twins
+    from stereotwin import pipeline
 
     ts_id = ctx.params["twinset_id"]
     with ctx.services.db.read() as conn:
@@ -36,19 +35,11 @@ def run(ctx: JobContext) -> JobOutcome:
         measured = load_measured(ctx, conn, lowres)
         inputs = [{"model_id": model.id, "hull_model_sha256": model_art.sha256}]
         inputs += [segmentation_input(conn, s) | {"particle_ids": lowres[s], "role": "lowres"} for s in lowres]
-    hull = HullModel.load(model_path)
-    parameters = PackingParameters.from_dict(model.packing)
     out_dir = ctx.scratch_dir / "twins"
-    ctx.progress(0.0, f"drawing {ts.count} twins", force=True)
-    progress = StagedProgress(ctx, 0.0, 0.95, {}, "drawing twins")
-
-    def on_twin(info: dict) -> None:
-        progress({"fraction": info["done"] / info["total"], "message": f"twin {info['done']}/{info['total']}"})
-
-    workers = max(1, min(int(ts.count), os.cpu_count() or 1))
-    result = draw_twins(hull, parameters, count=int(ts.count), seed=int(ts.seed),
-                        voxel_size_nm=float(ts.voxel_size_nm), measured=measured, scenario=ts.scenario,
-                        progress=on_twin, out_dir=out_dir, max_workers=workers, model_name=model.id)
+    with pipeline_callbacks(ctx, 0.0, 0.95) as callbacks:
+        result = pipeline.draw_twin_set(model_path, model.packing, count=int(ts.count), seed=int(ts.seed),
+                                        voxel_size_nm=float(ts.voxel_size_nm), measured=measured,
+                                        scenario=ts.scenario, out_dir=out_dir, model_name=model.id, **callbacks)
     ctx.progress(0.96, "storing meshes and figures", force=True)
     records = [to_jsonable(r) for r in result.records]
     files = []
@@ -61,7 +52,8 @@ def run(ctx: JobContext) -> JobOutcome:
         files.append((f"figure-{name}.png", ctx.store_file(Path(path), ".png"), "image/png"))
     histograms = to_jsonable(result.histograms)
     summary = {"count": len(records), "packing": to_jsonable(result.parameters), "scenario": result.scenario,
-               "projection_pixel_size_nm": result.projection_pixel_size_nm, "figures": sorted(result.figures)}
+               "projection_pixel_size_nm": result.projection_pixel_size_nm, "figures": sorted(result.figures),
+               "statistics": to_jsonable(result.summary)}
     prov = provenance(ctx, inputs=inputs,
                       parameters={"count": ts.count, "voxel_size_nm": ts.voxel_size_nm, "scenario": ts.scenario,
                                   "packing": to_jsonable(result.parameters)},

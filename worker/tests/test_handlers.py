@@ -1,39 +1,44 @@
-"""Handler helpers: progress mapping of science reports, curve thinning, fit settings."""
+"""Handler helpers: the pipeline's callbacks in a job, curve thinning, parameter split."""
 
-from types import SimpleNamespace
+import pytest
 
-from worker.handlers.fit import CALIBRATION_STAGES, StagedProgress, fit_config_kwargs, fraction_of, thin_curves
+from stereotwin.pipeline import Stopped, split_model_parameters
+from worker.handlers.common import pipeline_callbacks
+from worker.handlers.fit import thin_curves
+from worker.runner import JobInterrupted
 
 
 class FakeCtx:
-    def __init__(self):
+    def __init__(self, stop=False):
         self.reports = []
+        self.stop = stop
 
-    def progress(self, fraction, message=None, **kw):
-        self.reports.append((round(fraction, 6), message))
+    def progress(self, fraction, message=None, *, force=False):
+        self.reports.append((round(fraction, 6), message, force))
 
-    def check(self):
-        pass
-
-
-def test_fraction_of_reads_dicts_and_objects():
-    assert fraction_of({"stage": "bisection", "step": 3, "total": 6}) == (0.5, "bisection 3/6")
-    assert fraction_of({"done": 1, "total": 4})[0] == 0.25
-    assert fraction_of(SimpleNamespace(step=5, total_steps=10))[0] == 0.5
-    assert fraction_of(0.3) == (0.3, None)
-    assert fraction_of({"stage": "start"})[0] is None
+    def should_stop(self):
+        return self.stop
 
 
-def test_staged_progress_is_monotonic_across_stages():
+def test_pipeline_progress_is_mapped_into_the_jobs_share():
     ctx = FakeCtx()
-    p = StagedProgress(ctx, 0.8, 1.0, CALIBRATION_STAGES, "calibrating")
-    for report in ({"stage": "packing", "step": 1, "total": 2}, {"stage": "packing", "step": 2, "total": 2},
-                   {"stage": "bisection", "step": 1, "total": 4}, {"stage": "bisection", "step": 4, "total": 4}):
-        p(report)
-    values = [v for v, _ in ctx.reports]
-    assert values == sorted(values) and values[-1] == 1.0 and values[0] > 0.8
-    # packing ends at a quarter of the share: 0.8 + 0.2 * 0.25
-    assert values[1] == 0.85
+    with pipeline_callbacks(ctx, 0.15, 0.95) as cb:
+        cb["progress"](0.0, "segmenting", milestone=True)
+        cb["progress"](0.5, "half")
+        cb["progress"](1.0, "end")
+    assert ctx.reports == [(0.15, "segmenting", True), (0.55, "half", False), (0.95, "end", False)]
+    assert cb["should_stop"]() is False
+
+
+def test_stopped_inside_the_pipeline_interrupts_the_job():
+    ctx = FakeCtx(stop=True)
+    with pytest.raises(JobInterrupted):
+        with pipeline_callbacks(ctx) as cb:
+            if cb["should_stop"]():
+                raise Stopped()
+    with pytest.raises(ValueError):  # other errors pass unchanged (the runner decides)
+        with pipeline_callbacks(ctx):
+            raise ValueError("bad")
 
 
 def test_thin_curves_keeps_ends_and_bounds_length():
@@ -43,6 +48,9 @@ def test_thin_curves_keeps_ends_and_bounds_length():
     assert curves["l1"]["values"] == curves["l1"]["index"]
 
 
-def test_fit_config_takes_only_fit_fields():
-    params = {"steps": 10, "batch_size": 64, "n_calibration_hulls": 3, "voxel_size_nm": 0.2, "checkpoint_every": None}
-    assert fit_config_kwargs(params) == {"steps": 10, "batch_size": 64}
+def test_model_parameters_split_into_fit_and_calibration():
+    params = {"steps": 10, "batch_size": 64, "n_calibration_hulls": 3, "voxel_size_nm": 0.2, "seed": 5,
+              "checkpoint_every": None}
+    fit, calibration = split_model_parameters(params)
+    assert fit == {"steps": 10, "batch_size": 64, "seed": 5}
+    assert calibration == {"n_hulls": 3, "voxel_size_nm": 0.2, "seed": 5}

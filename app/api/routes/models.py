@@ -11,7 +11,7 @@ from app.api.deps import ServicesDep, SessionDep
 from app.problems import Problem
 from app.schema import model_inputs, models, twinsets
 from app.schemas.common import Page
-from app.schemas.models import ModelCreate, ModelPublic
+from app.schemas.models import ModelCreate, ModelPublic, model_warnings
 from app.schemas.twinsets import TwinSetCreate, TwinSetPublic
 from app.storage import new_id
 
@@ -19,6 +19,12 @@ router = APIRouter(prefix="/models", tags=["models"])
 
 FIT_JOB = "fit"
 TWINSET_JOB = "twinset"
+
+
+def _public(conn, row) -> dict:
+    out = crud.model_public(conn, row)
+    out["warnings"] = model_warnings(row.packing, row.provenance)
+    return out
 
 
 def _check_inputs(conn, ids: list[str], kind: str) -> dict[str, list[int]]:
@@ -62,7 +68,7 @@ def create_model(services: ServicesDep, body: ModelCreate, response: Response):
         for role, ids in (("lowres", body.lowres_segmentation_ids), ("highres", body.highres_segmentation_ids)):
             for pos, seg_id in enumerate(ids):
                 conn.execute(model_inputs.insert().values(model_id=model_id, segmentation_id=seg_id, role=role, position=pos))
-        out = crud.model_public(conn, crud.get_model(conn, model_id))
+        out = _public(conn, crud.get_model(conn, model_id))
     response.headers["Location"] = f"/api/v1/models/{model_id}"
     return out
 
@@ -71,12 +77,12 @@ def create_model(services: ServicesDep, body: ModelCreate, response: Response):
 def list_models(conn: SessionDep, limit: Annotated[int, Query(ge=1, le=1000)] = 100,
                 offset: Annotated[int, Query(ge=0)] = 0):
     rows, count = crud.list_rows(conn, models, limit=limit, offset=offset)
-    return {"data": [crud.model_public(conn, r) for r in rows], "count": count}
+    return {"data": [_public(conn, r) for r in rows], "count": count}
 
 
 @router.get("/{model_id}", response_model=ModelPublic)
 def get_model(conn: SessionDep, model_id: str):
-    return crud.model_public(conn, crud.require_model(conn, model_id))
+    return _public(conn, crud.require_model(conn, model_id))
 
 
 @router.post("/{model_id}/twinsets", status_code=202, response_model=TwinSetPublic,

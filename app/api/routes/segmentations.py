@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import inspect
 from typing import Annotated
 
 from fastapi import APIRouter, Query, Response
@@ -13,8 +12,10 @@ from app.api.files import artefact_response
 from app.problems import Problem
 from app.schema import segmentations
 from app.schemas.common import Page
-from app.schemas.segmentations import SegmentationCreate, SegmentationOverride, SegmentationPublic
+from app.schemas.segmentations import (SegmentationCreate, SegmentationDefaults, SegmentationOverride,
+                                       SegmentationPublic)
 from app.storage import new_id
+from stereotwin.config import segmentation_defaults
 
 router = APIRouter(prefix="/segmentations", tags=["segmentations"])
 
@@ -23,15 +24,19 @@ SEGMENTATION_JOB = "segmentation"
 
 def allowed_parameters(kind: str) -> set[str]:
     """Keyword parameters the segmenter of ``kind`` accepts (from its signature)."""
-    from stereotwin import segmentation
+    return set(segmentation_defaults(kind))
 
-    fn = segmentation.segment_lowres if kind == "lowres" else segmentation.segment_highres
-    names = set()
-    for i, (name, p) in enumerate(inspect.signature(fn).parameters.items()):
-        if i < 2 or p.kind in (p.VAR_POSITIONAL, p.VAR_KEYWORD):
-            continue  # image and pixel size come from the stored image
-        names.add(name)
-    return names
+
+def _public(conn, row, **kw) -> dict:
+    out = crud.segmentation_public(conn, row, **kw)
+    out["warnings"] = list((row.summary or {}).get("warnings") or [])
+    return out
+
+
+@router.get("/defaults", response_model=SegmentationDefaults,
+            summary="The segmenters' parameters and their defaults (from the science's signatures)")
+def get_defaults():
+    return {"lowres": segmentation_defaults("lowres"), "highres": segmentation_defaults("highres")}
 
 
 @router.post("", status_code=202, response_model=SegmentationPublic, summary="Segment an image (runs as a job)")
@@ -52,7 +57,7 @@ def create_segmentation(services: ServicesDep, body: SegmentationCreate, respons
             id=seg_id, image_id=image.id, kind=image.kind, parameters=body.parameters, job_id=job_id,
             created_at=crud.now(),
         ))
-        out = crud.segmentation_public(conn, crud.get_segmentation(conn, seg_id))
+        out = _public(conn, crud.get_segmentation(conn, seg_id))
     response.headers["Location"] = f"/api/v1/segmentations/{seg_id}"
     return out
 
@@ -66,12 +71,12 @@ def list_segmentations(
 ):
     where = None if image_id is None else segmentations.c.image_id == image_id
     rows, count = crud.list_rows(conn, segmentations, limit=limit, offset=offset, where=where)
-    return {"data": [crud.segmentation_public(conn, r, with_particles=False) for r in rows], "count": count}
+    return {"data": [_public(conn, r, with_particles=False) for r in rows], "count": count}
 
 
 @router.get("/{segmentation_id}", response_model=SegmentationPublic)
 def get_segmentation(conn: SessionDep, segmentation_id: str):
-    return crud.segmentation_public(conn, crud.require_segmentation(conn, segmentation_id))
+    return _public(conn, crud.require_segmentation(conn, segmentation_id))
 
 
 @router.patch("/{segmentation_id}", response_model=SegmentationPublic,
@@ -79,7 +84,7 @@ def get_segmentation(conn: SessionDep, segmentation_id: str):
 def override_segmentation(services: ServicesDep, segmentation_id: str, body: SegmentationOverride):
     with services.db.write() as conn:
         crud.override_particles(conn, segmentation_id, body.include, body.exclude)
-        return crud.segmentation_public(conn, crud.get_segmentation(conn, segmentation_id))
+        return _public(conn, crud.get_segmentation(conn, segmentation_id))
 
 
 @router.get("/{segmentation_id}/overlay.png", response_class=Response, summary="Labels drawn over the image")

@@ -12,7 +12,9 @@ from app import crud
 from app.api.deps import ServicesDep, SessionDep
 from app.api.files import artefact_response
 from app.problems import Problem
-from app.schemas.twinsets import DESCRIPTOR_FIELDS, TwinSetPublic
+from app.schemas.twinsets import (
+    DESCRIPTOR_COLUMNS, DESCRIPTOR_FIELDS, DescriptorsCsvMetadata, TwinSetPublic,
+)
 
 router = APIRouter(prefix="/twinsets", tags=["twinsets"])
 
@@ -38,7 +40,12 @@ def get_descriptors_json(conn: SessionDep, twinset_id: str):
             "count": len(records)}
 
 
-@router.get("/{twinset_id}/descriptors.csv", response_class=Response, summary="The descriptors as CSV")
+_CSV_METADATA = "descriptors.csv-metadata.json"
+
+
+@router.get("/{twinset_id}/descriptors.csv", response_class=Response, summary="The descriptors as CSV",
+            description=f"Columns as descriptors.json; units, the twin set and its statistics in the "
+                        f"companion {_CSV_METADATA} (linked by the Link header, rel=describedby).")
 def get_descriptors_csv(conn: SessionDep, twinset_id: str):
     _require_done(conn, twinset_id)
     buf = io.StringIO()
@@ -47,7 +54,27 @@ def get_descriptors_csv(conn: SessionDep, twinset_id: str):
     for r in crud.twin_records(conn, twinset_id):
         writer.writerow({k: r.get(k) for k in DESCRIPTOR_FIELDS})
     return Response(buf.getvalue(), media_type="text/csv; charset=utf-8",
-                    headers={"Content-Disposition": f'attachment; filename="{twinset_id}-descriptors.csv"'})
+                    headers={"Content-Disposition": f'attachment; filename="{twinset_id}-descriptors.csv"',
+                             "Link": f'<{_CSV_METADATA}>; rel="describedby"; type="application/csvm+json"'})
+
+
+@router.get("/{twinset_id}/" + _CSV_METADATA, response_model=DescriptorsCsvMetadata,
+            summary="Companion metadata of descriptors.csv (columns, units, statistics)")
+def get_descriptors_csv_metadata(conn: SessionDep, twinset_id: str):
+    row = _require_done(conn, twinset_id)
+    summary = row.summary or {}
+    columns = [{"name": k, "titles": k, "datatype": DESCRIPTOR_COLUMNS[k][0], "unit": DESCRIPTOR_COLUMNS[k][1],
+                "description": DESCRIPTOR_COLUMNS[k][2]} for k in DESCRIPTOR_FIELDS]
+    return {
+        "url": "descriptors.csv",
+        "dc:title": f"descriptors of the {row.count} twins of twin set {twinset_id}",
+        "tableSchema": {"columns": columns, "primaryKey": "index"},
+        "twinset": {"id": row.id, "model_id": row.model_id, "count": row.count, "seed": row.seed,
+                    "voxel_size_nm": row.voxel_size_nm,
+                    "projection_pixel_size_nm": summary.get("projection_pixel_size_nm"),
+                    "packing": summary.get("packing"), "scenario": row.scenario},
+        "statistics": summary.get("statistics"),
+    }
 
 
 @router.get("/{twinset_id}/histograms.json", summary="Histograms of the descriptors (twins vs measured)")
