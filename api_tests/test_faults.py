@@ -110,7 +110,12 @@ def test_failures_retry_with_backoff_then_fail(svc):
         job = wait_job(client, doomed, timeout=20)
         assert job["state"] == "failed" and job["attempts"] == 2 and "on purpose" in job["error"]
         retried = client.post(f"/api/v1/jobs/{doomed}/retry")
-        assert retried.status_code == 200 and retried.json()["state"] == "queued"
+        # the route returns the job as read after the retry: a worker may have claimed it
+        # (and even failed its first attempt) in between, as seen under load
+        assert retried.status_code == 200, retried.text
+        assert retried.json()["state"] in ("queued", "running") and retried.json()["attempts"] <= 1
+        job = wait_job(client, doomed, timeout=20)  # a fresh attempt budget, used up again
+        assert job["state"] == "failed" and job["attempts"] == 2
         assert_problem(client.post(f"/api/v1/jobs/{flaky}/retry"), 409)
         assert_problem(client.post("/api/v1/jobs/job_missing/retry"), 404)
 
