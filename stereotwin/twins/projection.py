@@ -133,12 +133,32 @@ def silhouette(
 
 
 def resample_mask(mask: np.ndarray, from_size_nm: float, to_size_nm: float) -> np.ndarray:
-    """Nearest-neighbour resampling of a 2D mask to another pixel size (pixel-centre sampling)."""
+    """Resample a 2D mask to another pixel size, sampling at the new pixel centres.
+
+    Onto coarser pixels (``to_size_nm > from_size_nm``) the nearest fine pixel decides, the
+    pixel-centre sampling of ``eq:rtwod_measured``. Onto finer pixels the mask is read by
+    bilinear interpolation and thresholded at 1/2: nearest-neighbour upsampling would copy
+    each coarse pixel into a block, and the staircase of those blocks reads as outline
+    roughness (``ew:roughness``) that no particle has (measured: docs/twins.md).
+    """
     m = np.asarray(mask, dtype=bool)
     if abs(from_size_nm - to_size_nm) < 1e-12 * to_size_nm:
         return m.copy()
     ny = int(np.floor((m.shape[0] - 1) * from_size_nm / to_size_nm)) + 1
     nx = int(np.floor((m.shape[1] - 1) * from_size_nm / to_size_nm)) + 1
-    iy = np.clip(np.rint(np.arange(ny) * to_size_nm / from_size_nm).astype(int), 0, m.shape[0] - 1)
-    ix = np.clip(np.rint(np.arange(nx) * to_size_nm / from_size_nm).astype(int), 0, m.shape[1] - 1)
-    return m[np.ix_(iy, ix)]
+    y = np.arange(ny) * (to_size_nm / from_size_nm)
+    x = np.arange(nx) * (to_size_nm / from_size_nm)
+    if to_size_nm > from_size_nm:
+        iy = np.clip(np.rint(y).astype(int), 0, m.shape[0] - 1)
+        ix = np.clip(np.rint(x).astype(int), 0, m.shape[1] - 1)
+        return m[np.ix_(iy, ix)]
+    # separable bilinear interpolation: rows first, then columns
+    y0 = np.clip(np.floor(y).astype(int), 0, m.shape[0] - 1)
+    y1 = np.minimum(y0 + 1, m.shape[0] - 1)
+    wy = (y - y0)[:, None].astype(np.float32)
+    f = m.astype(np.float32)
+    rows = f[y0] * (1 - wy) + f[y1] * wy
+    x0 = np.clip(np.floor(x).astype(int), 0, m.shape[1] - 1)
+    x1 = np.minimum(x0 + 1, m.shape[1] - 1)
+    wx = (x - x0)[None, :].astype(np.float32)
+    return (rows[:, x0] * (1 - wx) + rows[:, x1] * wx) >= 0.5

@@ -167,3 +167,30 @@ def test_closing_cache_matches_close_packing():
     for delta in (0.35, 0.8, 0.2, 0.0, 1.1, 0.5):  # grow, shrink, zero, grow again
         expected, _ = close_packing(centres, 1.0, delta, voxel_size_nm=0.1)
         assert np.array_equal(cache.closed(delta), expected), delta
+
+
+def _disc(radius_nm, pixel_size_nm):
+    n = int(2 * radius_nm / pixel_size_nm) + 21
+    c = (n - 1) / 2
+    yy, xx = np.mgrid[:n, :n]
+    return ((yy - c) ** 2 + (xx - c) ** 2) * pixel_size_nm ** 2 <= radius_nm ** 2
+
+
+def test_virtual_projection_from_coarse_voxels_keeps_a_smooth_outline():
+    """Coarse voxels (0.3 nm) seen at the HR pixel (0.102 nm): a disc's outline roughness
+    stays near that of the disc drawn at 0.102 nm (nearest-neighbour blocks gave 1.21
+    against 1.06, which pinned delta at the bracket's top in quick runs)."""
+    from stereotwin import outline as ol
+    from stereotwin.twins.projection import resample_mask
+
+    h_px = 1.6 / 0.102
+    fine = ol.roughness(ol.trace_outline(_disc(12.0, 0.102)), h_px)
+    up = resample_mask(_disc(12.0, 0.3), 0.3, 0.102)
+    assert ol.roughness(ol.trace_outline(up), h_px) < fine + 0.05
+    assert abs(up.sum() * 0.102 ** 2 / (np.pi * 144.0) - 1) < 0.01
+    # onto coarser pixels: pixel-centre (nearest) sampling, as before
+    coarse = _disc(12.0, 0.102)
+    down = resample_mask(coarse, 0.102, 0.678)
+    iy = np.clip(np.rint(np.arange(down.shape[0]) * 0.678 / 0.102).astype(int), 0, coarse.shape[0] - 1)
+    ix = np.clip(np.rint(np.arange(down.shape[1]) * 0.678 / 0.102).astype(int), 0, coarse.shape[1] - 1)
+    np.testing.assert_array_equal(down, coarse[np.ix_(iy, ix)])
