@@ -50,6 +50,12 @@ def test_killed_worker_job_is_retried_once_elsewhere(svc):
         [job_id] = noop(client, sleep_s=2.0, progress_steps=10)
         running = wait_running(client, job_id)
         assert running["attempts"] == 1
+        # kill it while the handler runs: "running" is set at the claim, before the handler
+        # has started (under load that gap is long enough for the kill to land in it)
+        deadline = time.monotonic() + 20
+        while not runs(svc).get(job_id) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert runs(svc).get(job_id), "the first attempt never started its handler"
         w1.send_signal(signal.SIGKILL)
         w1.wait()
         svc.workers.remove(w1)
