@@ -372,7 +372,7 @@ def hrtem_particle_voxels(
             f"the hull's smallest semi-axis {np.min(semi):.3g} nm must exceed r_sphere_nm "
             f"({r_sphere_nm} nm) by a voxel")
     rot = random_rotation(rng) if rotation is None else np.asarray(rotation, dtype=np.float64)
-    from stereotwin.twins.packing import DEFAULT_COUNT_RULE, check_count_rule, packing_domain
+    from stereotwin.twins.packing import DEFAULT_COUNT_RULE, check_count_rule, packing_domain, sphere_count
 
     rule = check_count_rule(DEFAULT_COUNT_RULE if count_rule is None else count_rule)
     hull_vox, origin = hrtem_hull_voxels(kind, semi, rot, voxel_size_nm)
@@ -384,9 +384,8 @@ def hrtem_particle_voxels(
             hull_radius_fn(kind, semi, rot), r_sphere_nm=float(r_sphere_nm),
             voxel_size_nm=v, count_rule=rule)
     domain_volume = float(np.count_nonzero(hull_vox)) * v**3
-    if n_spheres is None:  # sphere_count (§2.4) on the packing domain
-        n_from_volume = n_scale * 3.0 * domain_volume / (4.0 * math.pi * r_sphere_nm**3)
-        n_spheres = max(1, int(round(n_from_volume)))
+    if n_spheres is None:  # §2.4's count on the packing domain
+        n_spheres = max(1, sphere_count(domain_volume, float(r_sphere_nm), n_scale))
     packing = pack_spheres(hull_vox, voxel_size_nm=v, r_sphere_nm=float(r_sphere_nm),
                            n_spheres=int(n_spheres), max_iterations=int(max_iterations),
                            seed=rng, origin_nm=origin, stop_on_stall=True)
