@@ -17,7 +17,12 @@ generator step, kappa = 16):
 The machine is shared: the load average is printed with every number; re-run when it is
 quiet. Results also go to ``bench/out/bench_hull_fit.json``.
 
+``--against COMMIT`` instead times the fit loop (critic schedule, generator step, moving
+average; one thread) of the package at ``COMMIT`` and of the working tree in alternating
+subprocesses and prints the ratio (``bench/out/bench_hull_fit_against.json``).
+
 Usage: ``python bench/bench_hull_fit.py [--steps 200] [--no-default-fit] [--no-baseline]``
+or ``python bench/bench_hull_fit.py --against b667f3c [--rounds 3] [--steps 200]``
 """
 
 from __future__ import annotations
@@ -34,7 +39,9 @@ import numpy as np
 import torch
 from torch import nn
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+# a --worker run imports the package it was started for (baseline_tree.run_worker)
+sys.path.insert(0, os.environ.get("STEREOTWIN_BENCH_ROOT") if "--worker" in sys.argv
+                else str(Path(__file__).resolve().parents[1]))
 
 from stereotwin.hull import FitConfig, fit_hull_model  # noqa: E402
 from stereotwin.hull.fit import _Fit  # noqa: E402
@@ -61,22 +68,28 @@ def measured_set(n: int = 600) -> RadialSet:
                      pixel_size_nm=px)
 
 
-def time_loop(step_fn, critic_fn, steps: int, critic_every: int = 10, sync=None) -> float:
-    """Generator steps per second including the critic schedule (after a warm-up)."""
+def time_loop(step_fn, critic_fn, steps: int, critic_every: int = 10, sync=None,
+              cpu: bool = False):
+    """Generator steps per second including the critic schedule (after a warm-up).
+
+    With ``cpu``: ``(wall rate, CPU-time rate)``; the CPU-time rate (process time) is the
+    steadier figure on a shared machine whose other jobs take turns on the cores.
+    """
     for s in range(critic_every):  # warm-up: one critic step and a few generator steps
         if s == 0:
             critic_fn()
         step_fn()
     if sync:
         sync()
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     for s in range(steps):
         if s % critic_every == 0:
             critic_fn()
         step_fn()
     if sync:
         sync()
-    return steps / (time.perf_counter() - t0)
+    wall, proc = time.perf_counter() - t0, time.process_time() - c0
+    return (steps / wall, steps / proc) if cpu else steps / wall
 
 
 def optimised_rate(measured, steps: int, device: str) -> float:
@@ -165,6 +178,40 @@ class ReferenceLoop:
         self.opt_d.step()
 
 
+def fit_loop_rate(steps: int) -> dict:
+    """Steps/s of the fit's own loop (critic schedule, generator step, moving average) at the
+    defaults on one CPU thread: what :func:`against_commit` times in each package."""
+    torch.set_num_threads(1)
+    fit = _Fit(measured_set(), FitConfig(device="cpu"), torch.device("cpu"))
+
+    def step():
+        fit.generator_step()
+        fit.update_ema()
+        fit.step += 1
+
+    wall, cpu = time_loop(step, fit.critic_step, steps, cpu=True)
+    return {"wall": wall, "cpu": cpu, "load": load()}
+
+
+def against_commit(commit: str, steps: int, rounds: int) -> dict:
+    """The fit loop of ``commit``'s package and of the working tree, alternating rounds."""
+    from baseline_tree import extract_package, run_worker
+
+    old_root = extract_package(commit)
+    script = Path(__file__).resolve()
+    runs = {"old": [], "new": []}
+    for _ in range(rounds):
+        for name, root in (("old", old_root), ("new", None)):
+            runs[name].append(run_worker(script, ["--steps", str(steps)], root))
+    med = {k: {m: float(np.median([r[m] for r in v])) for m in ("wall", "cpu")}
+           for k, v in runs.items()}
+    paired = [n["cpu"] / o["cpu"] for o, n in zip(runs["old"], runs["new"])]
+    return {"commit": commit, "steps": steps, "rounds": runs, "median": med,
+            "ratio_cpu": med["new"]["cpu"] / med["old"]["cpu"],
+            "ratio_wall": med["new"]["wall"] / med["old"]["wall"],
+            "paired_ratio_cpu": paired}
+
+
 def extras_s(measured) -> dict:
     """Seconds of one BatchNorm recomputation and one selection candidate (defaults)."""
     cfg = FitConfig(device="cpu")
@@ -184,7 +231,29 @@ def main(argv=None) -> int:
     ap.add_argument("--steps", type=int, default=200, help="timed generator steps per setting")
     ap.add_argument("--no-default-fit", action="store_true")
     ap.add_argument("--no-baseline", action="store_true")
+    ap.add_argument("--against", metavar="COMMIT",
+                    help="time the fit loop of this commit's package against the working tree "
+                         "(alternating subprocesses, one thread) and stop")
+    ap.add_argument("--rounds", type=int, default=3, help="alternating rounds for --against")
+    ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    if args.worker:
+        print(json.dumps(fit_loop_rate(args.steps)))
+        return 0
+    if args.against:
+        res = against_commit(args.against, args.steps, args.rounds)
+        print(f"fit loop at b = 512, one thread, {args.steps} timed steps, "
+              f"{args.rounds} alternating rounds (load {load():.2f})")
+        print(f"{'round':<7}{'old wall':>10}{'new wall':>10}{'old cpu':>10}{'new cpu':>10}  steps/s")
+        for i, (o, n) in enumerate(zip(res["rounds"]["old"], res["rounds"]["new"])):
+            print(f"{i:<7}{o['wall']:>10.1f}{n['wall']:>10.1f}{o['cpu']:>10.1f}{n['cpu']:>10.1f}"
+                  f"  load {o['load']:.1f} / {n['load']:.1f}")
+        print(f"median ratio new / {args.against}: CPU time {res['ratio_cpu']:.2f}x, "
+              f"wall {res['ratio_wall']:.2f}x")
+        out = Path(__file__).resolve().parent / "out"
+        out.mkdir(exist_ok=True)
+        (out / "bench_hull_fit_against.json").write_text(json.dumps(res, indent=2))
+        return 0
 
     results = {"load_start": load()}
     print(f"load average at start: {results['load_start']:.2f} (2 cores shared)")

@@ -414,9 +414,11 @@ class RadialSet:
         w = u - i0
         i0 = i0.astype(np.int64) % big_k
         i1 = (i0 + 1) % big_k
-        base = self.radii_px[rows]
-        v0 = np.take_along_axis(base, i0, axis=1)
-        v1 = np.take_along_axis(base, i1, axis=1)
+        # flat gather: no copy of the drawn rows' K base radii (the fit draws 512 per step)
+        flat = self.radii_px.reshape(-1)
+        offset = rows[:, None] * big_k
+        v0 = flat[offset + i0]
+        v1 = flat[offset + i1]
         return v0 + w * (v1 - v0)
 
     def random_batch(self, n: int, kappa: int, rng, *, return_draws: bool = False):

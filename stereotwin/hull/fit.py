@@ -79,8 +79,7 @@ from stereotwin.config import FIT_DEFAULTS as _DEFAULTS
 from stereotwin.config import FIT_KAPPA_MULTIPLE
 
 from .harmonics import N_COEFFS
-from .losses import (DESCRIPTOR_LOSSES, critic_objective, loss_roughness,
-                     sorted_mean_abs_difference)
+from .losses import DESCRIPTOR_LOSSES, critic_objective, descriptor_losses, loss_roughness
 from .networks import DEFAULT_DISCRIMINATOR_CHANNELS, Discriminator, Generator
 from .projection import ProjectionGrid
 from .rotations import EulerCoefficientRotator
@@ -403,11 +402,16 @@ class _Fit:
             return
         d = min(self.cfg.ema_decay, (1.0 + self.step) / (10.0 + self.step))
         with torch.no_grad():
+            avg, cur = [], []
             for k, v in self.gen.state_dict().items():
                 if v.is_floating_point():
-                    self.ema[k].mul_(d).add_(v.detach(), alpha=1.0 - d)
+                    avg.append(self.ema[k])
+                    cur.append(v.detach())
                 else:
                     self.ema[k].copy_(v)
+            # one multi-tensor update instead of 2 x 14 small kernels (same arithmetic)
+            torch._foreach_mul_(avg, d)
+            torch._foreach_add_(avg, cur, alpha=1.0 - d)
 
     def model_state(self) -> dict:
         """Generator state of the model at this step, on the CPU.
@@ -521,6 +525,7 @@ class _Fit:
             obj = critic_objective(out[: k * n], out[k * n:])
         obj.backward()
         self.opt_d.step()
+        self.disc.parameters_changed()  # fused Adam: in place, no version bump
         return float(obj.detach())
 
     def generator_step(self) -> dict:
@@ -528,12 +533,9 @@ class _Fit:
         self.gen.train()
         grid_r, s2d = self._simulate(cfg.batch_size)
         m2d = self._measured(cfg.batch_size)
-        losses = {}
-        rel = []
-        for name, _, desc in DESCRIPTOR_LOSSES:
-            d_s, d_m = desc(s2d), desc(m2d)
-            losses[name] = sorted_mean_abs_difference(d_s, d_m)
-            rel.append(losses[name].detach() / d_m.mean().abs().clamp_min(1e-12))
+        l123, measured_means = descriptor_losses(s2d, m2d)
+        losses = {name: l123[i] for i, (name, _, _) in enumerate(DESCRIPTOR_LOSSES)}
+        rel = l123.detach() / measured_means.abs().clamp_min(1e-12)
         if cfg.use_discriminator:
             self.disc.requires_grad_(False)
             self.disc.train(cfg.critic_batchnorm == "separate")
@@ -547,7 +549,7 @@ class _Fit:
         self.opt_g.step()
         out = {k: float(v.detach()) for k, v in losses.items()}
         out["total"] = float(total.detach())
-        out["descriptor_distance"] = float(torch.stack(rel).mean())
+        out["descriptor_distance"] = float(rel.mean())
         out["negative_radius_fraction"] = float((grid_r.detach() <= 0).to(self.dtype).mean())
         return out
 
@@ -589,6 +591,7 @@ class _Fit:
                 f"The checkpoint is at step {ck['step']}, beyond steps={self.cfg.steps}.")
         self.gen.load_state_dict(ck["generator"])
         self.disc.load_state_dict(ck["discriminator"])
+        self.disc.parameters_changed()
         self.opt_g.load_state_dict(ck["opt_generator"])
         self.opt_d.load_state_dict(ck["opt_discriminator"])
         self.torch_rng.set_state(ck["torch_rng"])

@@ -32,7 +32,7 @@ from stereotwin import descriptors2d
 
 __all__ = ["sorted_mean_abs_difference", "loss_mean_radius", "loss_circumference",
            "loss_centeredness", "loss_discriminator", "loss_roughness", "critic_objective",
-           "DESCRIPTOR_LOSSES"]
+           "descriptor_losses", "DESCRIPTOR_LOSSES"]
 
 
 def sorted_mean_abs_difference(d_sim: torch.Tensor, d_meas: torch.Tensor) -> torch.Tensor:
@@ -76,6 +76,32 @@ DESCRIPTOR_LOSSES = (
     ("l2", loss_circumference, descriptors2d.circumference),
     ("l3", loss_centeredness, descriptors2d.centeredness),
 )
+
+
+def descriptor_losses(s2d: torch.Tensor, m2d: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``l1, l2, l3`` in one pass: the descriptors of both batches at once, one sort.
+
+    Parameters
+    ----------
+    s2d, m2d : (b, kappa) torch.Tensor
+        Simulated and measured radius functions.
+
+    Returns
+    -------
+    losses : (3,) torch.Tensor
+        ``l1, l2, l3`` (``mea.abs.dif`` of :data:`DESCRIPTOR_LOSSES`' descriptors), the
+        values of :func:`loss_mean_radius`, :func:`loss_circumference`,
+        :func:`loss_centeredness`.
+    measured_means : (3,) torch.Tensor
+        Mean of each descriptor over ``m2d`` (for relative distances), without gradient.
+    """
+    if s2d.shape != m2d.shape:
+        raise ValueError("l1..l3 compare equally many simulated and measured radius functions")
+    both = torch.cat([s2d, m2d])
+    d = torch.stack([desc(both) for _, _, desc in DESCRIPTOR_LOSSES]).reshape(3, 2, -1)
+    ordered = torch.sort(d, dim=-1).values
+    losses = (ordered[:, 0] - ordered[:, 1]).abs().mean(dim=-1)
+    return losses, d[:, 1].detach().mean(dim=-1)
 
 
 def loss_discriminator(discriminator: torch.nn.Module, s2d: torch.Tensor) -> torch.Tensor:

@@ -30,6 +30,8 @@ invariant under cyclic shifts, so D is invariant under rotations by multiples of
 
 from __future__ import annotations
 
+import functools
+
 import torch
 from torch import nn
 
@@ -104,20 +106,25 @@ class GroupedBatchNorm1d(nn.BatchNorm1d):
         if not self.training:
             scale = self.weight * torch.rsqrt(self.running_var + self.eps)
             return x * scale + (self.bias - self.running_mean * scale)
-        xg = x.reshape(groups, -1, c)
-        # statistics by batched matrix-vector products: several times faster on the CPU
-        # than a reduction over the middle axis of a narrow (few-channel) tensor
-        ones = torch.full((groups, 1, xg.shape[1]), 1.0 / xg.shape[1], dtype=x.dtype,
-                          device=x.device)
-        mean = torch.bmm(ones, xg)                        # (g, 1, C)
-        dev = xg - mean
-        var = torch.bmm(ones, dev * dev)                  # biased, as BatchNorm normalises
-        scale = self.weight * torch.rsqrt(var + self.eps)  # (g, 1, C)
-        y = dev * scale + self.bias
+        # ATen's fused batch norm (one kernel forward, one backward: 2-3x faster than the
+        # composed statistics on the CPU, bench/bench_hull_fit.py), once per group on its
+        # contiguous block; the returned batch means and inverse standard deviations feed
+        # the running statistics.
+        blocks = x.reshape(groups, -1, c)
+        count = blocks.shape[1]
+        outs, means, invstds = [], [], []
+        for block in blocks.unbind(0):
+            y, mean, invstd = torch.native_batch_norm(block, self.weight, self.bias, None, None,
+                                                      True, 0.0, self.eps)
+            outs.append(y)
+            means.append(mean)
+            invstds.append(invstd)
         if self.track_running_stats:
-            count = xg.shape[1]
-            self._update_running(mean.detach().reshape(groups, c),
-                                 var.detach().reshape(groups, c) * (count / max(count - 1, 1)))
+            with torch.no_grad():
+                invstd = torch.stack(invstds)
+                var = (invstd.reciprocal().square() - self.eps) * (count / max(count - 1, 1))
+                self._update_running(torch.stack(means), var)
+        y = outs[0] if groups == 1 else torch.cat(outs)
         return y.reshape(x.shape)
 
 
@@ -147,18 +154,40 @@ class Generator(nn.Module):
         return h
 
 
+@functools.lru_cache(maxsize=None)
+def _shift_operator(length: int) -> torch.Tensor:
+    """``S[s, t, k] = 1`` where input angle ``s`` feeds output angle ``t`` through tap ``k``.
+
+    Periodic kernel-3 convolution: ``s = (t + k - 1) mod length``; taps that meet (length
+    1 or 2) add up, as circular padding does. Shape ``(length, length, 3)``, float64, CPU.
+    """
+    s = torch.zeros(length, length, 3, dtype=torch.float64)
+    t = torch.arange(length)
+    for k in range(3):
+        s[(t + k - 1) % length, t, k] += 1.0
+    return s
+
+
+def _circulant(conv: nn.Conv1d, length: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(L C_in, L C_out)`` matrix and ``(L C_out,)`` bias of ``conv`` as a periodic
+    convolution over ``length`` angles on flattened channels-last input."""
+    shift = _shift_operator(length).to(dtype=conv.weight.dtype, device=conv.weight.device)
+    w = torch.einsum("stk,oik->sito", shift, conv.weight)
+    return w.reshape(length * conv.in_channels, -1), conv.bias.repeat(length)
+
+
 def _periodic_conv(h: torch.Tensor, conv: nn.Conv1d) -> torch.Tensor:
     """Kernel-3 convolution with periodic padding on channels-last ``(n, L, C_in)`` input.
 
     ``out[n, t, o] = b[o] + sum_{i, k} W[o, i, k] h[n, (t + k - 1) mod L, i]``, i.e.
     ``nn.Conv1d(..., padding=1, padding_mode='circular')`` with ``conv``'s weights, computed
-    as one matrix product (much faster than mkldnn for 1-16 channels).
+    as one matrix product with the block-circulant ``(L C_in, L C_out)`` matrix of the
+    kernel: no padded or shifted copies of the input, which dominated the critic's time
+    for its 1-16 channels (bench/bench_hull_fit.py).
     """
-    hp = torch.cat([h[:, -1:], h, h[:, :1]], dim=1)
-    length = h.shape[1]
-    x = torch.cat([hp[:, 0:length], hp[:, 1:length + 1], hp[:, 2:length + 2]], dim=2)
-    w = conv.weight.permute(2, 1, 0).reshape(-1, conv.out_channels)  # rows ordered (k, i)
-    return torch.matmul(x, w) + conv.bias
+    n, length, c_in = h.shape
+    w, b = _circulant(conv, length)
+    return torch.addmm(b, h.reshape(n, length * c_in), w).reshape(n, length, conv.out_channels)
 
 
 class _ConvBlock(nn.Module):
@@ -203,6 +232,51 @@ class Discriminator(nn.Module):
         self.cb15 = _ConvBlock(c[4], c[5])
         self.conv18 = nn.Conv1d(c[5], c[6], kernel_size=3)
 
+    def parameters_changed(self) -> None:
+        """Drop the cached eval-mode matrices (:meth:`_frozen_layers`). Call after an
+        optimiser step: fused Adam updates the weights in place without bumping their
+        version counters, so the cache key alone would not see it."""
+        self._frozen_generation = getattr(self, "_frozen_generation", 0) + 1
+
+    def _frozen_layers(self, kappa: int, dtype, device) -> list:
+        """Per convolution the ``(W, b)`` of one matrix product with the eval-mode BatchNorm
+        folded in (``W scale``, ``b scale + shift``), cached until :meth:`parameters_changed`
+        or a tensor's version counter (``load_state_dict``, BatchNorm updates) moves: the
+        generator's nine steps between two critic steps reuse them."""
+        tensors = list(self.parameters()) + list(self.buffers())
+        key = (kappa, dtype, str(device), getattr(self, "_frozen_generation", 0),
+               tuple((id(t), t._version) for t in tensors))
+        cache = getattr(self, "_frozen_cache", None)
+        if cache is not None and cache[0] == key:
+            return cache[1]
+        layers = []
+        with torch.no_grad():
+            lengths = (kappa, kappa, kappa // 2, kappa // 2, kappa // 4)
+            for cb, length in zip((self.cb1, self.cb4, self.cb8, self.cb11, self.cb15), lengths):
+                w, b = _circulant(cb.conv, length)
+                bn = cb.bn
+                scale = bn.weight * torch.rsqrt(bn.running_var + bn.eps)
+                shift = bn.bias - bn.running_mean * scale
+                layers.append(((w * scale.repeat(length)).to(dtype).contiguous(),
+                               (b * scale.repeat(length) + shift.repeat(length)).to(dtype)))
+            w, b = _circulant(self.conv18, kappa // 4)
+            layers.append((w.to(dtype).contiguous(), b.to(dtype)))
+        self._frozen_cache = (key, layers)
+        return layers
+
+    def _forward_frozen(self, radii: torch.Tensor) -> torch.Tensor:
+        """Eval mode with frozen parameters (the generator's ``l4``): six matrix products."""
+        n, kappa = radii.shape
+        layers = self._frozen_layers(kappa, radii.dtype, radii.device)
+        h = radii
+        for i, (w, b) in enumerate(layers[:-1]):
+            h = torch.relu(torch.addmm(b, h, w))
+            if i in (1, 3):  # MaxPool7, MaxPool14 on the flattened (angle, channel) axis
+                c = w.shape[1] // (kappa >> (i // 2))
+                h = h.reshape(n, -1, 2, c).amax(dim=2).reshape(n, -1)
+        w, b = layers[-1]
+        return torch.addmm(b, h, w).mean(dim=1)                    # Conv18, MEAN19
+
     def forward(self, radii: torch.Tensor, groups: int = 1) -> torch.Tensor:
         """``(n, kappa)`` radius functions to ``(n,)`` scores.
 
@@ -211,6 +285,8 @@ class Discriminator(nn.Module):
         """
         if radii.shape[-1] % 4:
             raise ValueError("kappa must be divisible by 4 (two max-pools of stride 2)")
+        if not self.training and not any(p.requires_grad for p in self.parameters()):
+            return self._forward_frozen(radii)
         h = radii.unsqueeze(-1)                                   # (n, kappa, 1)
         h = _max_pool2(self.cb4(self.cb1(h, groups), groups))     # MaxPool7
         h = _max_pool2(self.cb11(self.cb8(h, groups), groups))    # MaxPool14

@@ -63,11 +63,32 @@ def soft_maximum(values: torch.Tensor, dim: int = -1, temperature: float = 1.0) 
         return values.amax(dim=dim)
     if temperature < 0:
         raise ValueError("temperature must be >= 0")
-    # exp(m / tau) / sum exp(m' / tau), shifted by the (constant) maximum for stability;
-    # written out because torch.softmax is slow on the short, strided last axis used here.
-    shift = values.detach().amax(dim=dim, keepdim=True)
-    e = torch.exp((values - shift) / temperature)
-    return (values * e).sum(dim=dim) / e.sum(dim=dim)
+    return _SoftMaximum.apply(values.movedim(dim, -1), float(temperature))
+
+
+class _SoftMaximum(torch.autograd.Function):
+    """``sigma_tau`` over the last axis with its gradient written out.
+
+    ``y = sum_j v_j w_j``, ``w = softmax(v / tau)``; ``dy / dv_j = w_j (1 + (v_j - y) / tau)``:
+    two elementwise passes backward instead of autograd's chain through the
+    shift, exponential, products and both sums (the fit evaluates it every step).
+    """
+
+    @staticmethod
+    def forward(ctx, values, temperature):  # noqa: D102
+        # shifted by the maximum for stability; torch.softmax is slow on this short axis
+        e = torch.exp((values - values.amax(dim=-1, keepdim=True)) / temperature)
+        w = e / e.sum(dim=-1, keepdim=True)
+        y = (values * w).sum(dim=-1)
+        ctx.save_for_backward(values, w, y)
+        ctx.temperature = temperature
+        return y
+
+    @staticmethod
+    def backward(ctx, grad):  # noqa: D102
+        values, w, y = ctx.saved_tensors
+        dv = w * (1.0 + (values - y.unsqueeze(-1)) / ctx.temperature)
+        return dv * grad.unsqueeze(-1), None
 
 
 class ProjectionGrid:

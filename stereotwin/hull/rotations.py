@@ -158,6 +158,24 @@ def euler_matrix(alpha: torch.Tensor, beta: torch.Tensor, gamma: torch.Tensor) -
     return _rz(alpha) @ x @ _rz(beta) @ x.t() @ _rz(gamma)
 
 
+class _AzimuthalRotation(torch.autograd.Function):
+    """``a' = c a - s a[:, p]``: a rotation about z on ``(m, -m)`` coefficient pairs.
+
+    ``p`` pairs ``(l, m)`` with ``(l, -m)`` and is its own inverse, so the gradient is
+    ``c g - (s g)[:, p]``: a gather again, where autograd would scatter-add into zeros.
+    """
+
+    @staticmethod
+    def forward(ctx, a, cos, sin, partner):  # noqa: D102
+        ctx.save_for_backward(cos, sin, partner)
+        return cos * a - sin * a.index_select(1, partner)
+
+    @staticmethod
+    def backward(ctx, grad):  # noqa: D102
+        cos, sin, partner = ctx.saved_tensors
+        return cos * grad - (sin * grad).index_select(1, partner), None, None, None
+
+
 class EulerCoefficientRotator:
     """Uniformly random rotations applied to coefficient vectors through Euler angles.
 
@@ -185,7 +203,8 @@ class EulerCoefficientRotator:
 
     def _z(self, a: torch.Tensor, angle: torch.Tensor) -> torch.Tensor:
         ang = angle[:, None] * self._abs_m
-        return torch.cos(ang) * a - (self._sign * torch.sin(ang)) * a.index_select(1, self._partner)
+        return _AzimuthalRotation.apply(a, torch.cos(ang), self._sign * torch.sin(ang),
+                                        self._partner)
 
     @staticmethod
     def draw(n: int, generator: torch.Generator | None = None):

@@ -31,14 +31,26 @@ Choices (READING item 9):
 * **Averaging.** A single projection's ``gamma_O`` is noisy (it varies more
   between projection axes than between ``delta = 0`` and 0.5 nm, and single
   curves are not monotone). The simulated roughness at each step is the mean
-  over ``n_hulls`` hull realisations x ``n_axes`` projection axes (default 4 x
-  3). Each hull is given a uniformly random rotation once; its axes are the
-  three coordinate axes of the rotated frame (three orthogonal, uniformly
-  oriented views from one closing: the closing commutes with rotations, so
-  the packing centres are rotated and the rotated packing is closed on the
-  lattice).
+  over up to ``n_hulls`` hull realisations x ``n_axes`` projection axes (default 4 x
+  3), as many hulls as the step's decision needs (at least ``min_hulls``, 2): hulls
+  are added one at a time until the side of ``gamma_measured`` is clear at
+  ``decision_z`` standard errors or the standard error is below ``|d gamma / d delta|``
+  times the bisection tolerance (:mod:`.virtual_views`; every step records
+  ``n_hulls_used``, ``gamma_se``, ``stopped_by``). Each hull is given a uniformly
+  random rotation once; its axes are the three coordinate axes of the rotated
+  frame (three orthogonal, uniformly oriented views from one closing: the
+  closing commutes with rotations, so the packing centres are rotated and the
+  rotated packing is closed on the lattice).
 * **Reuse.** The packing does not depend on ``delta``: each hull is packed
-  once, every bisection step only re-closes it.
+  once, on first use, and every step only re-closes it (the dilation painted
+  from the centres, :func:`~stereotwin.twins.closing.close_packing`); a
+  ``(hull, delta)`` judged once is not closed again.
+* **Monotone shortcut** (``monotone_shortcut=True``): one cheap midpoint of the
+  bisection (the first of its left branch at or below ``probe_nm``, default
+  ``2 r_sphere``) is judged first; if it is already too smooth, the larger
+  midpoints before it (10 and 5 nm from ``[0, 20]``, whose grids padded by
+  ``delta`` cost the most) are decided by it, as they are whenever the mean
+  ``gamma_O`` falls with ``delta`` (``implied_by_nm`` in the trace).
 * **Virtual projection** at the high-resolution pixel size: the silhouette
   of the closed voxels along an axis is exact at the voxel size and is
   resampled (pixel-centre sampling) when the pixel size differs. The grid is
@@ -56,9 +68,10 @@ import numpy as np
 
 from stereotwin.errors import ParameterError
 from stereotwin.twins.closing import close_packing
-from stereotwin.twins.packing import pack_spheres
-from stereotwin.twins.projection import project_axis, random_rotation, resample_mask
-from stereotwin.twins.voxels import DEFAULT_VOXEL_SIZE_NM, RadiusTable, voxelize_hull
+from stereotwin.twins.projection import project_axis, resample_mask
+from stereotwin.twins.virtual_views import (DECISION_Z, HullNoise, VirtualHulls, judge_step,
+                                            pack_model_hull, rotate_zyx, secant_slope)
+from stereotwin.twins.voxels import DEFAULT_VOXEL_SIZE_NM, RadiusTable
 
 #: The paper's bisection bracket for delta (§2.4), nm.
 DELTA_RANGE_NM = (0.0, 20.0)
@@ -97,7 +110,18 @@ class PackingParameters:
     bisection_trace : list of dict
         One entry per bisection step.
     n_hulls, n_axes : int
-        Averaging of the simulated roughness.
+        Averaging of the simulated roughness: at most ``n_hulls`` hulls x ``n_axes`` views
+        per bisection step.
+    min_hulls : int
+        Hulls every step averaged before judging its noise (the steps' own counts are
+        ``bisection_trace[i]["n_hulls_used"]``).
+    n_hulls_packed, n_closings : int
+        Hulls packed and (hull, delta) closings computed by the calibration.
+    gamma_se : float or None
+        Standard error of the mean simulated ``gamma_O`` at the last judged step (pooled
+        between-hull spread over the steps).
+    delta_se_nm : float or None
+        ``gamma_se / |d gamma / d delta|`` there: the simulation's share of the delta noise.
     voxel_size_nm, pixel_size_nm : float
         Voxel size of the simulation and HR pixel size of the virtual projection.
     max_iterations : int
@@ -141,6 +165,11 @@ class PackingParameters:
     bisection_trace: list = field(default_factory=list)
     n_hulls: int = 0
     n_axes: int = 0
+    min_hulls: int = 0
+    n_hulls_packed: int = 0
+    n_closings: int = 0
+    gamma_se: float | None = None
+    delta_se_nm: float | None = None
     voxel_size_nm: float = DEFAULT_VOXEL_SIZE_NM
     pixel_size_nm: float | None = None
     max_iterations: int = 10_000
@@ -315,8 +344,7 @@ def measure_highres(highres_masks, *, offset: int = 10, min_run_length: int = 10
 
 
 def _rotate_zyx(centres_zyx: np.ndarray, rot: np.ndarray) -> np.ndarray:
-    xyz = centres_zyx[:, ::-1]
-    return (xyz @ rot.T)[:, ::-1]
+    return rotate_zyx(centres_zyx, rot)
 
 
 class ClosingCache:
@@ -443,28 +471,60 @@ def simulated_roughness(packings, rotations, r_sphere_nm: float, delta_nm: float
 
 def _pack_hulls(hull_model, n_hulls, seed, r, voxel_size_nm, max_iterations, n_scale,
                 stop_on_stall, report, count_rule=None):
-    """Pack ``n_hulls`` hulls of the model with the twins' rule (``count_rule``, default
-    :data:`~stereotwin.twins.packing.DEFAULT_COUNT_RULE`: the same packing domain as
-    :func:`~stereotwin.twins.twin.build_twin`; it does not depend on ``delta``)."""
-    from stereotwin.twins.packing import DEFAULT_COUNT_RULE, packing_domain
-
-    rule = DEFAULT_COUNT_RULE if count_rule is None else count_rule
+    """Pack ``n_hulls`` hulls of the model (:func:`~.virtual_views.pack_model_hull`: the
+    twins' packing domain; it does not depend on ``delta``)."""
     packings, rotations, info = [], [], []
     for k in range(int(n_hulls)):
-        ss = np.random.SeedSequence(seed, spawn_key=(k,))
-        s_hull, s_pack, s_rot = ss.spawn(3)
-        coeff = hull_model.sample_coefficients_nm(1, int(s_hull.generate_state(1)[0]))[0]
-        hull, origin, _ = packing_domain(hull_radius_table(hull_model, coeff), r_sphere_nm=r,
-                                         voxel_size_nm=voxel_size_nm, count_rule=rule)
-        pk = pack_spheres(hull, voxel_size_nm=voxel_size_nm, r_sphere_nm=r, origin_nm=origin,
-                          seed=s_pack, max_iterations=max_iterations, n_scale=n_scale,
-                          stop_on_stall=stop_on_stall)
-        packings.append(pk.centres_nm)
-        rotations.append(random_rotation(np.random.default_rng(s_rot)))
-        info.append(pk.summary())
-        report({"stage": "packing", "step": k + 1, "total": int(n_hulls),
-                "r_sphere_nm": r, "n_spheres": pk.n_spheres, "iterations": pk.iterations})
+        c, rot, summary = pack_model_hull(hull_model, k, seed=seed, r_sphere_nm=r,
+                                          voxel_size_nm=voxel_size_nm,
+                                          max_iterations=max_iterations, n_scale=n_scale,
+                                          stop_on_stall=stop_on_stall, count_rule=count_rule)
+        packings.append(c)
+        rotations.append(rot)
+        info.append(summary)
+        report({"stage": "packing", "step": k + 1, "total": int(n_hulls), "r_sphere_nm": r,
+                "n_spheres": summary.get("n_spheres"), "iterations": summary.get("iterations")})
     return packings, rotations, info
+
+
+def _last_se(trace: list) -> float | None:
+    """SE of the mean ``gamma_O`` at the last judged bisection step (None if not finite)."""
+    steps = [e for e in trace if isinstance(e.get("step"), int) and e.get("implied_by_nm") is None]
+    se = steps[-1].get("gamma_se") if steps else None
+    return float(se) if se is not None and np.isfinite(se) else None
+
+
+def _delta_se_nm(trace: list) -> float | None:
+    """The delta noise of the simulation side: last step's ``gamma_se / |d gamma/d delta|``."""
+    steps = [e for e in trace if isinstance(e.get("step"), int) and e.get("implied_by_nm") is None]
+    if not steps:
+        return None
+    se, slope = steps[-1].get("gamma_se"), steps[-1].get("slope_per_nm")
+    if se is None or not slope or not np.isfinite(se):
+        return None
+    return float(se / abs(slope))
+
+
+def _probe_midpoint(lo: float, hi: float, tol: float, limit_nm: float) -> float | None:
+    """First midpoint of the bisection's left branch (``lo + (hi - lo) / 2^j``) at or
+    below ``limit_nm``; None when that is the first midpoint itself (nothing to skip)."""
+    first = d = 0.5 * (lo + hi)
+    while d > limit_nm and d - lo > tol:  # the bracket [lo, d] still has a midpoint
+        d = 0.5 * (lo + d)  # the bisection's own arithmetic: the same float
+    return None if d == first else d
+
+
+def _implied_by(judged: dict, delta_nm: float, gamma_measured: float) -> float | None:
+    """A judged ``delta'`` that decides the midpoint ``delta_nm`` if the mean ``gamma_O``
+    falls with delta: too smooth at ``delta' <= delta_nm`` or too rough at
+    ``delta' >= delta_nm``. Within one bisection only the probe can be such a point."""
+    for d, res in judged.items():
+        if d == delta_nm:
+            continue  # judged itself (the probe's own midpoint)
+        g = res["gamma_simulated"]
+        if (d <= delta_nm and g <= gamma_measured) or (d >= delta_nm and g > gamma_measured):
+            return d
+    return None
 
 
 def _next_radius(history, r_hat: float) -> float:
@@ -510,6 +570,10 @@ def calibrate_packing(
     offset: int = 10,
     min_run_length: int = 10,
     delta_statistic: str = "gamma",
+    min_hulls: int = 2,
+    decision_z: float = DECISION_Z,
+    monotone_shortcut: bool = True,
+    probe_nm: float | None = None,
 ) -> PackingParameters:
     """Calibrate ``r_sphere`` and ``delta`` of the sphere packing model (§2.4).
 
@@ -521,7 +585,9 @@ def calibrate_packing(
     highres_masks : list of (mask, pixel_size_nm)
         Segmented high-resolution particles.
     n_hulls : int
-        Hull realisations averaged per bisection step.
+        At most this many hull realisations are averaged per bisection step (``n_axes``
+        views each); each step adds hulls until its decision is clear
+        (:func:`~.virtual_views.judge_step`), at least ``min_hulls``.
     seed : int
         Seeds hulls, packings, rotations and virtual images.
     voxel_size_nm : float
@@ -571,6 +637,24 @@ def calibrate_packing(
         ``gamma_O`` at every step and, for ``"concave_radius"``, the simulated and measured
         concave radii (``concave_radius_simulated_nm``, ``concave_radius_measured_nm``).
 
+    min_hulls : int
+        Hulls every step averages before its noise is judged (2: the first between-hull
+        spread); ``min_hulls >= n_hulls`` is the fixed ``n_hulls x n_axes`` average.
+        Only for ``delta_statistic="gamma"``; ``"concave_radius"`` averages ``n_hulls``.
+    decision_z : float
+        A step stops adding hulls when ``|mean gamma_O - gamma_measured| >= decision_z SE``
+        (SE of the mean over hulls, pooled spread) or when ``SE <= |d gamma/d delta|
+        tolerance_nm`` (the secant of the nearest judged steps).
+    monotone_shortcut : bool
+        Judge one cheap midpoint first (the first of the left branch at or below
+        ``probe_nm``) and take the decisions it implies for larger midpoints if the mean
+        ``gamma_O`` falls with delta (recorded as ``implied_by_nm`` in the trace): the
+        large-delta steps, whose padded grids cost the most, are not closed when the
+        answer lies below the probe. Under that monotonicity the bracket is the
+        bisection's. Default True (``delta_statistic="gamma"`` only).
+    probe_nm : float, optional
+        Default ``2 r_sphere``.
+
     Returns
     -------
     PackingParameters
@@ -584,8 +668,10 @@ def calibrate_packing(
         ``"matched"``, the rounds in ``bisection_trace[i]["round"]`` and the
         estimator values ``r_hat_simulated_nm``.
     """
-    if int(n_hulls) < 1 or not (1 <= int(n_axes) <= 3):
-        raise ParameterError("n_hulls must be >= 1 and n_axes in 1..3")
+    if int(n_hulls) < 1 or not (1 <= int(n_axes) <= 3) or int(min_hulls) < 1:
+        raise ParameterError("n_hulls and min_hulls must be >= 1 and n_axes in 1..3")
+    if not float(decision_z) > 0:
+        raise ParameterError("decision_z must be positive")
     if r_sphere_method not in ("direct", "matched"):
         raise ParameterError("r_sphere_method must be 'direct' or 'matched'")
     lo0, hi0 = (float(x) for x in delta_range_nm)
@@ -613,39 +699,63 @@ def calibrate_packing(
     r = r_hat
     trace = []
     gamma_s = None
-
     last = {}
-    cache_state = {}
+    n_max = int(n_hulls)
+    sequential = delta_statistic == "gamma"  # the noise rule judges gamma_O
+    n_min = min(int(min_hulls), n_max) if sequential else n_max
+    shortcut = bool(monotone_shortcut) and sequential
+    probe_limit = 2.0 * r_hat if probe_nm is None else float(probe_nm)
 
-    def caches_for(packings, rotations, r):
-        key = (id(packings), r)
-        if cache_state.get("key") != key:
-            cache_state["key"] = key
-            cache_state["caches"] = [ClosingCache(_rotate_zyx(c, rot), r, voxel_size_nm, erosion)
-                                     for c, rot in zip(packings, rotations)]
-        return cache_state["caches"]
+    def make_hulls(r):
+        def pack_one(k):
+            out = pack_model_hull(hull_model, k, seed=seed, r_sphere_nm=r,
+                                  voxel_size_nm=voxel_size_nm, max_iterations=max_iterations,
+                                  n_scale=n_scale, stop_on_stall=stop_on_stall)
+            report({"stage": "packing", "step": k + 1, "total": n_max, "r_sphere_nm": r,
+                    "n_spheres": out[2].get("n_spheres"), "iterations": out[2].get("iterations")})
+            return out
+        return VirtualHulls(pack_one, r_sphere_nm=r, voxel_size_nm=voxel_size_nm,
+                            pixel_size_nm=px, h_nm=r_hat, n_axes=int(n_axes), erosion=erosion,
+                            imaging=imaging, seed=seed)
 
-    def bisect(packings, rotations, r, lo, hi, rnd, tol):
+    def bisect(hulls, r, lo, hi, rnd, tol):
         nonlocal gamma_s
         n_steps = int(np.ceil(np.log2((hi - lo) / tol))) if hi - lo > tol else 0
+        noise, means, judged = HullNoise(), {}, {}
+
+        def judge(d):
+            if d not in judged:
+                slope = secant_slope(means, d)
+                res = judge_step(hulls, d, gamma_m, noise, min_hulls=n_min, max_hulls=n_max,
+                                 slope_per_nm=slope, tolerance_nm=tol, z=float(decision_z))
+                res["slope_per_nm"] = slope
+                judged[d] = res
+                means[d] = res["hull_means"]
+            return judged[d]
+
+        probe = _probe_midpoint(lo, hi, tol, probe_limit) if shortcut else None
+        if probe is not None:
+            judge(probe)  # cheap first: it may decide the costly large-delta steps
         step = 0
         while hi - lo > tol:
             d = 0.5 * (lo + hi)
-            gammas, masks = simulated_roughness(
-                packings, rotations, r, d, voxel_size_nm=voxel_size_nm, pixel_size_nm=px,
-                n_axes=int(n_axes), erosion=erosion, h_nm=r_hat, imaging=imaging, seed=seed,
-                return_masks=True, caches=caches_for(packings, rotations, r))
-            last["masks"], last["delta_nm"] = masks, d
-            gamma_s = float(np.mean(gammas))
-            concave_s = (_concave_statistic([(m, px) for m in masks], offset)
+            implied = _implied_by(judged, d, gamma_m) if shortcut else None
+            res = judged[implied] if implied is not None else judge(d)
+            if implied is None:
+                last["masks"], last["delta_nm"] = res["masks"], d
+                gamma_s = res["gamma_simulated"]
+            concave_s = (_concave_statistic([(m, px) for m in res["masks"]], offset)
                          if delta_statistic == "concave_radius" else None)  # ~4x gamma's cost
             entry = {"round": rnd, "step": step, "r_sphere_nm": r, "delta_nm": d,
-                     "low_nm": lo, "high_nm": hi, "gamma_simulated": gamma_s,
-                     "gamma_std": float(np.std(gammas)), "gammas": gammas,
+                     "low_nm": lo, "high_nm": hi, "gamma_simulated": res["gamma_simulated"],
+                     "gamma_std": float(np.std(res["gammas"])), "gammas": res["gammas"],
                      "gamma_measured": gamma_m, "concave_radius_simulated_nm": concave_s,
-                     "concave_radius_measured_nm": concave_m}
+                     "concave_radius_measured_nm": concave_m,
+                     "n_hulls_used": res["n_hulls_used"], "gamma_se": res["gamma_se"],
+                     "stopped_by": res["stopped_by"], "slope_per_nm": res["slope_per_nm"],
+                     "implied_by_nm": implied}
             if delta_statistic == "gamma":
-                close_more = gamma_s > gamma_m  # too rough: close more
+                close_more = res["gamma_simulated"] > gamma_m  # too rough: close more
             else:  # concave arcs too tight (or none): close more
                 close_more = not (concave_s >= concave_m)
             if close_more:
@@ -656,12 +766,19 @@ def calibrate_packing(
             trace.append(entry)
             step += 1
             report({"stage": "bisection", "round": rnd, "step": step, "total": n_steps,
-                    "delta_nm": d, "gamma_simulated": gamma_s, "gamma_measured": gamma_m})
+                    "delta_nm": d, "gamma_simulated": res["gamma_simulated"],
+                    "gamma_measured": gamma_m, "n_hulls_used": res["n_hulls_used"]})
+        if probe is not None and not any(e["delta_nm"] == probe and e["round"] == rnd
+                                         for e in trace):
+            res = judged[probe]  # judged, but the bisection never came to its midpoint
+            trace.append({"round": rnd, "step": "probe", "r_sphere_nm": r, "delta_nm": probe,
+                          "gamma_simulated": res["gamma_simulated"], "gammas": res["gammas"],
+                          "gamma_measured": gamma_m, "n_hulls_used": res["n_hulls_used"],
+                          "gamma_se": res["gamma_se"], "stopped_by": res["stopped_by"]})
         return 0.5 * (lo + hi), lo, hi
 
-    packings, rotations, _ = _pack_hulls(hull_model, n_hulls, seed, r, voxel_size_nm,
-                                         max_iterations, n_scale, stop_on_stall, report)
-    delta, _, _ = bisect(packings, rotations, r, lo0, hi0, 0, tol)
+    hulls = make_hulls(r)
+    delta, _, _ = bisect(hulls, r, lo0, hi0, 0, tol)
     converged = None
     if r_sphere_method == "matched":
         history = []
@@ -682,16 +799,14 @@ def calibrate_packing(
             if converged or rnd == int(max_outer) - 1:
                 break  # (r, delta) stays the last pair the bisection ran for
             r = r_new
-            packings, rotations, _ = _pack_hulls(hull_model, n_hulls, seed, r, voxel_size_nm,
-                                                 max_iterations, n_scale, stop_on_stall,
-                                                 report)
+            hulls = make_hulls(r)
             # warm start around the previous delta; the full bracket when the answer
             # lands on an inner edge of the warm one
             w = max(4 * tol, 0.3 * delta)
             wlo, whi = max(lo0, delta - w), min(hi0, delta + w)
-            delta, blo, bhi = bisect(packings, rotations, r, wlo, whi, rnd + 1, tol)
+            delta, blo, bhi = bisect(hulls, r, wlo, whi, rnd + 1, tol)
             if (blo <= wlo and wlo > lo0) or (bhi >= whi and whi < hi0):
-                delta, _, _ = bisect(packings, rotations, r, lo0, hi0, rnd + 1, tol)
+                delta, _, _ = bisect(hulls, r, lo0, hi0, rnd + 1, tol)
     warnings = []
     if delta - lo0 <= tol or hi0 - delta <= tol:
         low = delta - lo0 <= tol
@@ -706,10 +821,8 @@ def calibrate_packing(
             "bracket_nm": [lo0, hi0], "tolerance_nm": tol,
             "gamma_measured": float(gamma_m)})
         if low:  # gamma_O falls with delta: the loosest packing is the roughest reachable
-            g_low = float(np.mean(simulated_roughness(
-                packings, rotations, r, lo0, voxel_size_nm=voxel_size_nm, pixel_size_nm=px,
-                n_axes=int(n_axes), erosion=erosion, h_nm=r_hat, imaging=imaging, seed=seed,
-                caches=caches_for(packings, rotations, r))))
+            g_low = float(np.mean([g for k in range(len(hulls.packings))
+                                   for g in hulls.gammas(k, lo0)[0]]))
             if gamma_m > g_low:
                 warnings.append({
                     "code": "gamma_above_reachable",
@@ -745,7 +858,10 @@ def calibrate_packing(
         gamma_measured=float(gamma_m), gamma_simulated=gamma_s,
         r_sphere_per_image_nm=meas["r_sphere_per_image_nm"],
         gamma_per_image=meas["gamma_per_image"], bisection_trace=trace,
-        n_hulls=int(n_hulls), n_axes=int(n_axes), voxel_size_nm=float(voxel_size_nm),
+        n_hulls=int(n_hulls), n_axes=int(n_axes), min_hulls=int(n_min),
+        n_hulls_packed=len(hulls.packings), n_closings=int(hulls.n_closings),
+        gamma_se=_last_se(trace), delta_se_nm=_delta_se_nm(trace),
+        voxel_size_nm=float(voxel_size_nm),
         pixel_size_nm=float(px), max_iterations=int(max_iterations),
         stop_on_stall=bool(stop_on_stall), erosion=erosion, seed=seed,
         r_sphere_method=r_sphere_method, r_sphere_statistic=r_sphere_statistic,

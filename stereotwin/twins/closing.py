@@ -27,26 +27,35 @@ closed digital ball. Lattice distances are ``sqrt(k)`` for integers ``k``;
 thresholds are placed between consecutive ``sqrt(k)`` so that float32 EDT
 values are classified exactly.
 
-Implementation: the thresholds are applied to *squared* EDTs (``edt.edtsq``),
-which on the unit lattice are integers held exactly in float32, so
-``EDT^2 <= floor(delta^2)`` (dilation) and ``EDT^2 > k`` (erosion) are exact
-integer tests, equivalent to the ``sqrt(k)`` thresholds above (tested) and
-free of the square roots; the masks are passed as uint8 views (the package's
-fastest input) with ``parallel`` threads.
+Implementation: the thresholds are applied to *squared* distances, which on the
+unit lattice are integers, so ``EDT^2 <= floor(delta^2)`` (dilation) and
+``EDT^2 > k`` (erosion) are exact integer tests, equivalent to the ``sqrt(k)``
+thresholds above (tested). Two engines give the same voxels (:func:`far_voxels`,
+tested): the ``edt`` package's full squared EDT (float32 grid, uint8 views,
+``parallel`` threads; the reference) and, by default, a compiled separable
+transform *capped* at ``k + 1`` (:mod:`._closing_numba`): offsets beyond
+``sqrt(k)`` cannot decide the threshold, so it runs ``2 (2 isqrt(k) + 1)``
+uint16 min-adds per voxel over the mask's row extents with a ring of
+``2 isqrt(k) + 1`` planes, in place, instead of a float32 grid.
 
 The grid is padded by ``ceil(delta / v) + 1`` voxels (READING item 9) so that
 the dilation is not clipped; the result is cropped back (the closing lies in
 the convex hull of ``B``).
 
-For a sphere packing ``B = U_i B(p_i, r)``, :func:`close_packing` rasterises
-``B`` exactly (row intervals plus a cumulative sum) and closes the voxels. The
-continuous dilation ``U_i B(p_i, r + delta)`` would save one EDT, but it was
-measured to break the monotonicity in ``delta`` badly (up to 8% of the volume
-on 10-voxel spheres): a continuous dilation followed by a lattice erosion
-erodes by ``sqrt(floor(delta^2))`` voxels rather than ``delta``, a lag that
-jumps with ``delta``. Dilating and eroding with the same digital ball keeps
-the closed volume monotone up to lattice fluctuations (~0.2%, digital balls of
-different radii are not compatible, so digital closings form no exact
+For a sphere packing ``B = U_i B_i`` (``B_i`` the voxel centres in ball ``i``),
+:func:`close_packing` paints the *digital* dilation ``B + D`` from the centres
+(:mod:`.dilation`: per ball an integer max-plus of its rows with the digital
+ball's rows, no distance transform) and erodes it with one threshold; the
+two-EDT route (rasterise ``B``, dilate and erode by EDTs) stays as
+``method="two_edt"``; both give the same voxels (tested). The *continuous*
+dilation ``U_i B(p_i, r + delta)`` is a different, larger set: it was measured
+to break the monotonicity in ``delta`` badly (up to 8% of the volume on
+10-voxel spheres; a continuous dilation followed by a lattice erosion erodes by
+``sqrt(floor(delta^2))`` voxels rather than ``delta``, a lag that jumps with
+``delta``), which is why the painted set is the digital one. Dilating and
+eroding with the same digital ball keeps the closed volume monotone up to
+lattice fluctuations (~0.2-0.7% between nearby deltas, tested; digital balls
+of different radii are not compatible, so digital closings form no exact
 granulometry).
 
 Lattice ties. With ``erosion="paper"`` and ``delta`` exactly a lattice
@@ -69,6 +78,29 @@ try:
     import edt as _edt
 except ImportError:  # pragma: no cover
     _edt = None
+
+from stereotwin.twins.cavities import cavity_voxels, fill_cavities  # noqa: F401 (re-export)
+
+try:
+    from stereotwin.twins import _closing_numba as _nb
+except ImportError:  # pragma: no cover - numba is a declared dependency
+    _nb = None
+
+#: Distance-threshold engines: ``"capped"`` (compiled, capped separable transform),
+#: ``"edt"`` (the ``edt`` package's full squared EDT, the reference), ``"auto"``.
+ENGINES = ("auto", "capped", "edt")
+#: Closing methods of :func:`close_packing`.
+METHODS = ("auto", "paint", "two_edt")
+#: ``engine="auto"`` runs the capped transform up to this ``isqrt(k)``: it costs
+#: ``2 (2q + 1)`` min-adds per voxel (~0.4 ns each, 30 nm twin, delta = 9.8 voxels: 14 ns
+#: per voxel against ~50 ns for the full EDT), so it stops paying near ``q ~ 30``
+#: (docs/twins.md); 24 keeps a margin (delta <= 2.5 nm at 0.102 nm voxels).
+CAPPED_MAX_Q = 24
+#: Cost model of ``method="auto"`` (seconds, measured on the 30 nm twin, docs/twins.md):
+#: painting ~0.85 ns per (ball row, digital-ball row) pair; rasterising + the dilation's
+#: full EDT ~60 ns per voxel of the padded grid.
+PAINT_S_PER_ROW_PAIR = 0.85e-9
+EDT_DILATION_S_PER_VOXEL = 60e-9
 
 
 def _edt_vox(mask: np.ndarray, parallel: int = 1, outside_false: bool = True) -> np.ndarray:
@@ -152,31 +184,108 @@ def _check(delta_nm, voxel_size_nm):
         raise ParameterError("delta_nm must be a finite number >= 0")
 
 
+def _engine(engine: str, k: int) -> str:
+    if engine not in ENGINES:
+        raise ParameterError(f"engine must be one of {ENGINES}")
+    capped_ok = _nb is not None and 2 * k + 1 < 2**16
+    if engine == "capped" and not capped_ok:
+        raise ParameterError("engine='capped' needs numba and 2 K + 1 < 65536")
+    if engine == "auto":
+        return "capped" if capped_ok and math.isqrt(max(k, 0)) <= CAPPED_MAX_Q else "edt"
+    return engine
+
+
+def paint_pays(n_balls: int, radius_vox: float, k_sq: int, grid_voxels: int) -> bool:
+    """Whether painting ``B + D`` (:mod:`.dilation`) is estimated cheaper than rasterising
+    ``B`` and dilating it by a full EDT (``method="auto"`` of :func:`close_packing`).
+
+    Painting costs ``n (2 ceil(r) + 3)^2 (2 isqrt(K) + 1)^2`` row pairs, growing as
+    ``delta^2`` per ball, while the EDT grows with the grid; the crossover is near
+    ``delta ~ 3-4 nm`` for 1.6 nm balls at 0.102 nm (model constants above)."""
+    if _nb is None:
+        return False  # the numpy painting is a reference, not faster than the EDT
+    rows = (2 * math.ceil(radius_vox) + 3) ** 2
+    nq = 2 * math.isqrt(int(k_sq)) + 1
+    paint = n_balls * rows * nq * nq * PAINT_S_PER_ROW_PAIR
+    return paint < grid_voxels * EDT_DILATION_S_PER_VOXEL
+
+
+def far_voxels(mask: np.ndarray, k: int, *, invert: bool = False, black_border: bool = True,
+               engine: str = "auto", parallel: int = 1, out: np.ndarray | None = None):
+    """Voxels of ``fg = mask != invert`` whose squared EDT to the background exceeds ``k``.
+
+    Parameters
+    ----------
+    mask : ndarray of bool, shape (nz, ny, nx)
+    k : int
+        Squared-distance threshold (voxel units^2, >= 0).
+    invert : bool
+        Use the complement of ``mask`` as the foreground (no copy with the capped engine).
+    black_border : bool
+        Voxels beyond the grid count as background (else they are ignored).
+    engine : {"auto", "capped", "edt"}
+        ``"capped"``: the compiled capped transform (:mod:`._closing_numba`);
+        ``"edt"``: the ``edt`` package's full squared EDT (float32 grid), the reference;
+        ``"auto"``: capped where numba is installed and ``isqrt(k) <=``
+        :data:`CAPPED_MAX_Q` (where it is faster), else ``"edt"``.
+    parallel : int
+        Threads of the ``edt`` engine.
+    out : ndarray of bool, optional
+        Output (may be ``mask`` itself with the capped engine: each plane is read before
+        it is written).
+
+    Returns
+    -------
+    ndarray of bool, the mask's shape (the same voxels with either engine, tested).
+    """
+    m = np.ascontiguousarray(mask, dtype=bool)
+    if out is None:
+        out = np.empty(m.shape, dtype=bool)
+    if _engine(engine, k) == "edt":
+        fg = ~m if invert else m
+        out[...] = fg & (_edtsq_vox(fg, parallel, outside_false=black_border) > k)
+        return out
+    q = math.isqrt(k)
+    ring = np.empty((2 * q + 1,) + m.shape[1:], dtype=np.uint16)
+    _nb.far_from_background(m, int(k), q, bool(invert), bool(black_border), ring, out)
+    return out
+
+
 def dilate_voxels(voxels: np.ndarray, delta_nm: float, *, voxel_size_nm: float,
-                  parallel: int = 1) -> np.ndarray:
+                  parallel: int = 1, engine: str = "auto") -> np.ndarray:
     """``d_delta`` on a grid that already has a margin of ``delta`` (same shape)."""
     _check(delta_nm, voxel_size_nm)
     x = np.asarray(voxels, dtype=bool)
     if delta_nm == 0:
         return x.copy()
+    K = dilation_threshold_sq(delta_nm / voxel_size_nm)
     # squared distance to the nearest voxel of B (0 on B itself, so B is included)
-    sq = _edtsq_vox(~x, parallel, outside_false=False)
-    return sq <= dilation_threshold_sq(delta_nm / voxel_size_nm)
+    if _engine(engine, K) == "edt":
+        return _edtsq_vox(~x, parallel, outside_false=False) <= K
+    far = far_voxels(x, K, invert=True, black_border=False, engine="capped")
+    return np.logical_not(far, out=far)
 
 
 def erode_voxels(voxels: np.ndarray, delta_nm: float, *, voxel_size_nm: float,
-                 erosion: str = "paper", parallel: int = 1) -> np.ndarray:
-    """``e_delta``: voxels whose nearest outside voxel centre is at ``>= delta`` (same shape)."""
+                 erosion: str = "paper", parallel: int = 1, engine: str = "auto",
+                 in_place: bool = False) -> np.ndarray:
+    """``e_delta``: voxels whose nearest outside voxel centre is at ``>= delta`` (same shape).
+
+    ``in_place=True`` overwrites ``voxels`` (a contiguous bool array) with the result
+    when the capped engine runs (saves one grid of memory)."""
     _check(delta_nm, voxel_size_nm)
     x = np.asarray(voxels, dtype=bool)
     k = erosion_threshold_sq(delta_nm / voxel_size_nm, erosion)
     if k < 0:
-        return x.copy()
-    return _edtsq_vox(x, parallel) > k
+        return x if in_place else x.copy()
+    if _engine(engine, k) == "edt":
+        return _edtsq_vox(x, parallel) > k
+    own = in_place and x is voxels and x.flags.c_contiguous
+    return far_voxels(x, k, engine="capped", out=x if own else None)
 
 
 def close_voxels(voxels: np.ndarray, delta_nm: float, *, voxel_size_nm: float,
-                 erosion: str = "paper", parallel: int = 1) -> np.ndarray:
+                 erosion: str = "paper", parallel: int = 1, engine: str = "auto") -> np.ndarray:
     """Closing ``c_delta(B) = e_delta(d_delta(B))`` of a voxel set by distance transforms.
 
     Parameters
@@ -192,6 +301,9 @@ def close_voxels(voxels: np.ndarray, delta_nm: float, *, voxel_size_nm: float,
         ``"adjunct"``: erosion by the closed ball (``EDT > delta``).
     parallel : int
         Threads for the ``edt`` package.
+    engine : {"auto", "capped", "edt"}
+        Distance thresholds by the compiled capped transform or the ``edt`` package
+        (:func:`far_voxels`; the same voxels).
 
     Returns
     -------
@@ -206,8 +318,11 @@ def close_voxels(voxels: np.ndarray, delta_nm: float, *, voxel_size_nm: float,
         return b.copy()  # c_0(B) = B
     pad = int(math.ceil(delta_nm / voxel_size_nm)) + 1
     x = np.pad(b, pad)
-    d = dilate_voxels(x, delta_nm, voxel_size_nm=voxel_size_nm, parallel=parallel)
-    e = erode_voxels(d, delta_nm, voxel_size_nm=voxel_size_nm, erosion=erosion, parallel=parallel)
+    d = dilate_voxels(x, delta_nm, voxel_size_nm=voxel_size_nm, parallel=parallel,
+                      engine=engine)
+    del x
+    e = erode_voxels(d, delta_nm, voxel_size_nm=voxel_size_nm, erosion=erosion,
+                     parallel=parallel, engine=engine, in_place=True)
     return np.ascontiguousarray(e[pad:-pad, pad:-pad, pad:-pad])
 
 
@@ -284,12 +399,20 @@ def packing_grid(centres_nm: np.ndarray, radius_nm: float, voxel_size_nm: float,
 
 
 def close_packing(centres_nm: np.ndarray, r_sphere_nm: float, delta_nm: float, *,
-                  voxel_size_nm: float, erosion: str = "paper", parallel: int = 1):
+                  voxel_size_nm: float, erosion: str = "paper", parallel: int = 1,
+                  method: str = "auto"):
     """Closed sphere packing ``c_delta(U_i B(p_i, r))`` on a lattice-aligned grid.
 
-    ``B`` is rasterised exactly (:func:`rasterize_balls`) on a grid padded by
-    ``ceil(delta / v) + 1`` voxels and closed by :func:`close_voxels`'s two
-    distance transforms.
+    ``B`` is the exact rasterisation of the balls (:func:`rasterize_balls`) on a grid
+    padded by ``ceil(delta / v) + 1`` voxels. ``method="paint"`` paints the dilation
+    ``B + D`` from the centres (:func:`stereotwin.twins.dilation.dilate_balls`) and
+    erodes it with one distance threshold (:func:`erode_voxels`, in place, the capped
+    engine up to ``delta ~ 2.5 nm`` at 0.102 nm); ``method="two_edt"`` rasterises ``B``
+    and takes both thresholds from the ``edt`` package's squared EDTs (the implementation
+    before, kept as the reference); ``"auto"`` (default) paints where
+    :func:`paint_pays` (small ``delta``; the painting grows as ``delta^2`` per ball) and
+    otherwise rasterises and runs the automatic engines. All give the same voxels
+    (tested).
 
     Parameters
     ----------
@@ -299,6 +422,9 @@ def close_packing(centres_nm: np.ndarray, r_sphere_nm: float, delta_nm: float, *
         Sphere radius and closing magnitude, nm.
     voxel_size_nm : float
     erosion : {"paper", "adjunct"}
+    parallel : int
+        Threads of the ``edt`` package (``method="two_edt"``).
+    method : {"auto", "paint", "two_edt"}
 
     Returns
     -------
@@ -308,9 +434,14 @@ def close_packing(centres_nm: np.ndarray, r_sphere_nm: float, delta_nm: float, *
     origin_nm : ndarray (3,)
         Centre of voxel (0, 0, 0), nm, ``(z, y, x)``.
     """
+    from stereotwin.twins.dilation import dilate_balls
+
     _check(delta_nm, voxel_size_nm)
     if not (r_sphere_nm > 0):
         raise ParameterError("r_sphere_nm must be positive")
+    if method not in METHODS:
+        raise ParameterError(f"method must be one of {METHODS}")
+    erosion_threshold_sq(0.0, erosion)  # validates erosion
     v = float(voxel_size_nm)
     shape_b, origin_b = packing_grid(centres_nm, r_sphere_nm, v, margin_vox=1)
     if delta_nm == 0:
@@ -319,129 +450,26 @@ def close_packing(centres_nm: np.ndarray, r_sphere_nm: float, delta_nm: float, *
     pad = int(math.ceil(delta_nm / v)) + 1
     shape_d = tuple(s + 2 * pad for s in shape_b)
     origin_d = origin_b - pad * v
-    b = rasterize_balls((np.asarray(centres_nm) - origin_d) / v, r_sphere_nm / v, shape_d)
-    d = dilate_voxels(b, delta_nm, voxel_size_nm=v, parallel=parallel)
-    del b
-    e = erode_voxels(d, delta_nm, voxel_size_nm=v, erosion=erosion, parallel=parallel)
+    centres_vox = (np.asarray(centres_nm, dtype=float) - origin_d) / v
+    K = dilation_threshold_sq(delta_nm / v)
+    if method == "auto":
+        method = "paint" if paint_pays(len(centres_vox), r_sphere_nm / v, K,
+                                       int(np.prod(shape_d))) else "raster"
+    if method == "raster":
+        b = rasterize_balls(centres_vox, r_sphere_nm / v, shape_d)
+        d = dilate_voxels(b, delta_nm, voxel_size_nm=v, parallel=parallel)
+        del b
+        e = erode_voxels(d, delta_nm, voxel_size_nm=v, erosion=erosion, parallel=parallel,
+                         in_place=True)
+    elif method == "paint":
+        d = dilate_balls(centres_vox, r_sphere_nm / v, K, shape_d)
+        e = erode_voxels(d, delta_nm, voxel_size_nm=v, erosion=erosion, parallel=parallel,
+                         in_place=True)
+    else:
+        b = rasterize_balls(centres_vox, r_sphere_nm / v, shape_d)
+        d = dilate_voxels(b, delta_nm, voxel_size_nm=v, parallel=parallel, engine="edt")
+        del b
+        e = erode_voxels(d, delta_nm, voxel_size_nm=v, erosion=erosion, parallel=parallel,
+                         engine="edt")
     del d
     return np.ascontiguousarray(e[pad:-pad, pad:-pad, pad:-pad]), origin_b
-
-
-def fill_cavities(voxels: np.ndarray) -> tuple[np.ndarray, int, int]:
-    """Fill the enclosed cavities of a voxel set (background not connected to the grid border).
-
-    A TEM image cannot see a void inside a solid particle, and an enclosed void would add
-    its walls to the surface area; twins fill them by default. The background is taken
-    6-connected (the complement of a 26-connected solid), as in
-    ``scipy.ndimage.binary_fill_holes`` with its default structure, whose result this
-    equals (tested).
-
-    Method (exact, two levels): the grid is cut into 4^3 blocks (four bools along x are
-    one uint32 word, so block occupancy is 32 word operations per block); empty blocks
-    connected through empty blocks to the border are exterior; only the other blocks
-    that hold background (the surface layer and any void) are labelled, each on its own
-    (one ``scipy.ndimage.label`` call on the stacked blocks), and the labels are joined
-    across block faces and to the exterior blocks by a sparse graph's connected
-    components. Measured 1.3-1.9x faster than one ``ndimage.label`` of the whole
-    background (:func:`_fill_cavities_label`) and 4-7x faster than ``binary_fill_holes``
-    (docs/twins.md).
-
-    Parameters
-    ----------
-    voxels : ndarray of bool, shape (nz, ny, nx)
-
-    Returns
-    -------
-    filled : ndarray of bool, same shape
-    n_voxels : int
-        Voxels added.
-    n_cavities : int
-        Enclosed background components filled.
-    """
-    from scipy import ndimage
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
-    x = np.asarray(voxels, dtype=bool)
-    if x.ndim != 3:
-        raise ParameterError("voxels must be a 3D array")
-    s = 4
-    # one empty block around the grid: every border block is exterior
-    xp = np.pad(x, [(s, s + int(-n % s)) for n in x.shape])
-    Z, Y, X = (int(n) // s for n in xp.shape)
-    u = xp.view(np.uint32).reshape(Z, s, Y, s, X)  # one word = four voxels along x
-    w_or = u[:, 0] | u[:, 1] | u[:, 2] | u[:, 3]
-    w_or = w_or[:, :, 0] | w_or[:, :, 1] | w_or[:, :, 2] | w_or[:, :, 3]
-    w_and = u[:, 0] & u[:, 1] & u[:, 2] & u[:, 3]
-    w_and = w_and[:, :, 0] & w_and[:, :, 1] & w_and[:, :, 2] & w_and[:, :, 3]
-    full = w_and == 0x01010101
-    lab_c, _ = ndimage.label(w_or == 0)  # empty blocks, 6-connected
-    border = np.unique(np.concatenate([lab_c[0].ravel(), lab_c[-1].ravel(),
-                                       lab_c[:, 0].ravel(), lab_c[:, -1].ravel(),
-                                       lab_c[:, :, 0].ravel(), lab_c[:, :, -1].ravel()]))
-    ext = np.isin(lab_c, border[border > 0]).reshape(-1)
-    idx = np.flatnonzero(~full.reshape(-1) & ~ext)  # blocks whose background is unknown
-    m_blocks = idx.size
-    if m_blocks == 0:
-        return x.copy(), 0, 0
-    bz, by, bx = np.unravel_index(idx, (Z, Y, X))
-    o = np.arange(s)
-    words = u[bz[:, None, None], o[None, :, None], by[:, None, None], o[None, None, :],
-              bx[:, None, None]]
-    blocks = np.ascontiguousarray(words).view(np.bool_).reshape(m_blocks, s, s, s)
-    stack = np.zeros((m_blocks, s + 1, s, s), dtype=bool)  # a solid plane between blocks
-    stack[:, :s] = ~blocks
-    lab, n_lab = ndimage.label(stack.reshape(m_blocks * (s + 1), s, s))
-    lab = lab.reshape(m_blocks, s + 1, s, s)[:, :s]
-    pos = np.full(Z * Y * X, -1, dtype=np.int64)
-    pos[idx] = np.arange(m_blocks)
-    src, dst, seeds = [], [], []
-    for a, stride in enumerate((Y * X, X, 1)):
-        last = [slice(None)] * 4
-        last[a + 1] = s - 1
-        first = [slice(None)] * 4
-        first[a + 1] = 0
-        f_last = lab[tuple(last)].reshape(m_blocks, -1)
-        f_first = lab[tuple(first)].reshape(m_blocks, -1)
-        nb = pos[idx + stride]  # (active blocks never touch the padded border)
-        both = nb >= 0
-        fa, fb = f_last[both], f_first[nb[both]]
-        ok = (fa > 0) & (fb > 0)
-        src.append(fa[ok])
-        dst.append(fb[ok])
-        for face, nb_ext in ((f_last, ext[idx + stride]), (f_first, ext[idx - stride])):
-            f = face[nb_ext]
-            seeds.append(f[f > 0])
-    src = np.concatenate(src)
-    dst = np.concatenate(dst)
-    graph = coo_matrix((np.ones(src.size, np.int8), (src, dst)), shape=(n_lab + 1, n_lab + 1))
-    n_comp, comp = connected_components(graph, directed=False)
-    exterior = np.zeros(n_comp, dtype=bool)
-    exterior[comp[np.concatenate(seeds)]] = True
-    cavity = ~exterior[comp]
-    cavity[0] = False
-    mb, i, j, k = np.nonzero(cavity[lab])
-    if mb.size == 0:
-        return x.copy(), 0, 0
-    out = x.copy()
-    out[bz[mb] * s + i - s, by[mb] * s + j - s, bx[mb] * s + k - s] = True
-    n_cav = int(np.unique(comp[np.flatnonzero(cavity)]).size)
-    return out, int(mb.size), n_cav
-
-
-def _fill_cavities_label(voxels: np.ndarray) -> tuple[np.ndarray, int, int]:
-    """Reference for :func:`fill_cavities`: one ``ndimage.label`` of the whole background."""
-    from scipy import ndimage
-
-    x = np.asarray(voxels, dtype=bool)
-    labels, n = ndimage.label(~x)
-    if n == 0:
-        return x.copy(), 0, 0
-    border = np.zeros(n + 1, dtype=bool)
-    for face in (labels[0], labels[-1], labels[:, 0], labels[:, -1], labels[:, :, 0],
-                 labels[:, :, -1]):
-        border[np.unique(face)] = True
-    border[0] = True
-    enclosed = ~border[labels]
-    k = int(np.count_nonzero(enclosed))
-    return x | enclosed, k, int(n + 1 - np.count_nonzero(border))

@@ -49,7 +49,13 @@ Choices where the paper is silent (READING item 7):
   (rounded distances, gradient direction). A move that would put a centre
   outside ``P`` (the hull voxel at its rounded position is empty) is
   rejected, the centre stays, and :attr:`Packing.guard_rejections` counts it.
-* **Neighbours** come from a ``scipy.spatial.cKDTree`` rebuilt every
+* **Backends** (``backend=``, :attr:`Packing.backend`). ``"numba"``: the
+  compiled Jacobi loop of :mod:`stereotwin.twins._packing_numba` (a cell list
+  rebuilt every iteration, exact closest centre within ``2 r``, the same
+  floating-point operations, identical trajectories: tested). ``"numpy"``: the
+  vectorised loop below, the reference and the fallback where numba is missing
+  or its JIT is disabled. ``"auto"`` (default) takes numba when it can.
+* **Neighbours** (numpy) come from a ``scipy.spatial.cKDTree`` rebuilt every
   iteration and queried with ``k=2`` and ``distance_upper_bound=2 r`` (a
   nearest neighbour farther than ``2 r`` does not move a centre). A Verlet
   list was tried and dropped: in the jammed regime every centre moves by
@@ -113,7 +119,10 @@ class Packing:
         Summed nearest-neighbour overlap ``sum_i max(0, 2 r - |p_i - p_i'|)`` at
         the start of each iteration, nm.
     neighbour_rebuilds : int
-        Spatial trees built (one per Jacobi iteration).
+        Neighbour structures built (one ``cKDTree`` or cell list per Jacobi iteration).
+    backend : str
+        What ran the iterations: ``"numba"`` (the compiled cell-list kernel) or
+        ``"numpy"`` (the vectorised ``cKDTree`` loop, the reference).
     """
 
     centres_nm: np.ndarray
@@ -126,6 +135,7 @@ class Packing:
     neighbour_rebuilds: int = 0
     update: str = "jacobi"
     n_from_volume: float = field(default=float("nan"))
+    backend: str = "numpy"
 
     @property
     def n_spheres(self) -> int:
@@ -154,6 +164,7 @@ class Packing:
             "overlapping_pairs": int(ov.size),
             "summed_overlap_nm": float(ov.sum()),
             "update": self.update,
+            "backend": self.backend,
         }
 
 
@@ -248,6 +259,13 @@ def _uniform_points(hull: np.ndarray, n: int, rng: np.random.Generator) -> np.nd
     return out[:n]
 
 
+def _sq_norm(v: np.ndarray) -> np.ndarray:
+    """Row-wise ``(v0^2 + v1^2) + v2^2`` of an ``(m, 3)`` array, spelled out elementwise:
+    the same operations in the same order on every platform (``einsum`` and ``norm`` may
+    pair the terms differently under SIMD), so the compiled kernel can match it bit for bit."""
+    return v[:, 0] * v[:, 0] + v[:, 1] * v[:, 1] + v[:, 2] * v[:, 2]
+
+
 class _Geometry:
     """Distance-to-outside lookups on the hull grid (voxel units)."""
 
@@ -303,11 +321,11 @@ class _Geometry:
         # central differences in float32 (as the EDT), one gather for the six neighbours
         nb = df[flat[:, None] + self.offsets6]
         g = (nb[:, 0::2] - nb[:, 1::2]).astype(np.float64)
-        gn = np.linalg.norm(g, axis=1)
+        gn = np.sqrt(_sq_norm(g))
         bad = gn < 1e-6
         if bad.any():  # on a ridge of the EDT: push towards the star point
             v = self.star - idx[bad]
-            vn = np.linalg.norm(v, axis=1)
+            vn = np.sqrt(_sq_norm(v))
             vn[vn == 0] = 1.0
             g[bad] = v / vn[:, None]
             gn[bad] = 1.0
@@ -332,6 +350,7 @@ def pack_spheres(
     nearest_outside: str = "gradient",
     distance_vox: np.ndarray | None = None,
     parallel: int = 1,
+    backend: str = "auto",
 ) -> Packing:
     """Pack ``n`` overlapping spheres of radius ``r_sphere_nm`` in the hull (§2.2.2).
 
@@ -361,9 +380,17 @@ def pack_spheres(
         the same arithmetic; for the bit-identity test and the bench only.)
     nearest_outside : {"gradient", "feature"}
     distance_vox : ndarray, optional
-        Precomputed :func:`hull_distance_vox` of the hull (reused across calls).
+        Precomputed :func:`hull_distance_vox` of the hull (reused across calls); it must
+        be that of ``hull_voxels`` (the numba kernel reads ``P`` as ``distance > 0``).
     parallel : int
-        Threads for the distance transform.
+        Threads for the distance transform and the numba kernel (numba's threads are
+        used from :data:`NUMBA_THREADED_MIN_CENTRES` centres on).
+    backend : {"auto", "numba", "numpy"}
+        Who runs the Jacobi iterations: the compiled cell-list kernel
+        (:mod:`stereotwin.twins._packing_numba`, identical trajectories) or the
+        vectorised ``cKDTree`` loop (the reference). ``"auto"``: numba when it is
+        importable and compiling (not ``NUMBA_DISABLE_JIT``) and ``update="jacobi"``.
+        :attr:`Packing.backend` records which ran.
 
     Returns
     -------
@@ -381,6 +408,7 @@ def pack_spheres(
         raise ParameterError("update must be 'jacobi' or 'gauss_seidel'")
     if stall_window < 1 or not (stall_tolerance >= 0):
         raise ParameterError("stall_window must be >= 1 and stall_tolerance >= 0")
+    backend = _resolve_backend(backend, update)
     if not hull.any():
         raise ParameterError("the hull is empty")
     if hull[0].any() or hull[-1].any() or hull[:, 0].any() or hull[:, -1].any() \
@@ -408,10 +436,15 @@ def pack_spheres(
     geo = _Geometry(hull, dist, nearest_outside, star)
     P = _uniform_points(hull, n, rng)
     r = r_sphere_nm / v
-    runner = {"jacobi": _jacobi, "jacobi_plain": _jacobi_plain,
-              "gauss_seidel": _gauss_seidel}[update]
-    P, it, stopped, guard, moved, overlap, rebuilds = runner(
-        P, geo, r, max_iterations, stop_on_stall, stall_window, stall_tolerance)
+    if backend == "numba":
+        P, it, stopped, guard, moved, overlap, rebuilds = _jacobi_numba(
+            P, geo, r, max_iterations, stop_on_stall, stall_window, stall_tolerance,
+            threads=int(parallel))
+    else:
+        runner = {"jacobi": _jacobi, "jacobi_plain": _jacobi_plain,
+                  "gauss_seidel": _gauss_seidel}[update]
+        P, it, stopped, guard, moved, overlap, rebuilds = runner(
+            P, geo, r, max_iterations, stop_on_stall, stall_window, stall_tolerance)
     return Packing(
         centres_nm=origin + P * v,
         r_sphere_nm=float(r_sphere_nm),
@@ -423,7 +456,95 @@ def pack_spheres(
         neighbour_rebuilds=rebuilds,
         update=update,
         n_from_volume=float(n_from_volume),
+        backend=backend,
     )
+
+
+#: Packing backends (``pack_spheres(backend=...)``).
+BACKENDS = ("auto", "numba", "numpy")
+#: From this many centres on, and with ``parallel > 1``, the numba kernel spreads them over
+#: ``parallel`` threads. Measured slower than one thread at 913 and 7,019 centres (30 and
+#: 60 nm) on the shared 2-core machine (bench_packing.py, docs/twins.md), hence above both.
+NUMBA_THREADED_MIN_CENTRES = 20_000
+
+
+def numba_available() -> bool:
+    """Whether the compiled packing kernel can run: numba importable and compiling
+    (``NUMBA_DISABLE_JIT`` would run the kernel as pure Python, far slower than numpy)."""
+    return _numba_kernel() is not None
+
+
+def _numba_kernel():
+    """The :mod:`~stereotwin.twins._packing_numba` module, imported on first use (numba's
+    import costs ~0.3 s, paid only by callers that pack), or ``None``."""
+    global _NUMBA_KERNEL
+    if _NUMBA_KERNEL is _UNSET:
+        try:
+            import numba
+
+            if numba.config.DISABLE_JIT:
+                raise ImportError("NUMBA_DISABLE_JIT is set")
+            from stereotwin.twins import _packing_numba
+        except ImportError:
+            _packing_numba = None
+        _NUMBA_KERNEL = _packing_numba
+    return _NUMBA_KERNEL
+
+
+_UNSET = object()
+_NUMBA_KERNEL = _UNSET
+
+
+def _resolve_backend(backend: str, update: str) -> str:
+    if backend not in BACKENDS:
+        raise ParameterError(f"backend must be one of {BACKENDS}, got {backend!r}")
+    if backend == "numpy":
+        return backend
+    if backend == "numba":
+        if update != "jacobi":
+            raise ParameterError(f"backend='numba' runs update='jacobi' only, not {update!r}")
+        if _numba_kernel() is None:
+            raise ParameterError("backend='numba' needs numba (importable, JIT enabled)")
+        return backend
+    return "numba" if update == "jacobi" and _numba_kernel() is not None else "numpy"
+
+
+def _jacobi_numba(P, geo, r, max_it, stop_on_stall, window, tol, threads=1):
+    """:func:`_jacobi` by the compiled kernel (same trajectory, tested). The kernel runs
+    ``stall_window`` iterations per call when the stall rule is on (it is only tested at
+    multiples of the window), else all of them in one call."""
+    kern = _numba_kernel()
+    import numba
+
+    P = np.ascontiguousarray(P, dtype=np.float64)
+    flat = geo.flat_clipped(P).astype(np.int64)
+    moved_hist = np.zeros(max_it, dtype=np.int32)
+    overlap_hist = np.zeros(max_it, dtype=np.float64)
+    threaded = threads > 1 and P.shape[0] >= NUMBA_THREADED_MIN_CENTRES
+    feature = geo.feature if geo.mode == "feature" else None
+    chunk = window if stop_on_stall else max(max_it, 1)
+    previous_threads = numba.get_num_threads()
+    if threaded:
+        numba.set_num_threads(max(1, min(threads, numba.config.NUMBA_NUM_THREADS)))
+    guard = builds = it = 0
+    stopped = "max_iterations"
+    try:
+        while it < max_it:
+            done, converged, g, b = kern.run_jacobi(
+                P, flat, geo.dist_flat, geo.strides, geo.hi_f, geo.star, feature, r, it,
+                min(chunk, max_it - it), moved_hist, overlap_hist, threaded)
+            it += done
+            guard += g
+            builds += b
+            if converged:
+                stopped = "converged"
+                break
+            if stop_on_stall and _stalled(overlap_hist, it, window, tol):
+                stopped = "stall"
+                break
+    finally:
+        numba.set_num_threads(previous_threads)
+    return P, it, stopped, guard, moved_hist[:it], overlap_hist[:it], builds
 
 
 def _stalled(overlap, it, window, tol):
@@ -487,7 +608,7 @@ def _jacobi(P, geo, r, max_it, stop_on_stall, window, tol):
             pc = P[cand]
             x = geo.nearest_outside(flat[cand], np.rint(pc).astype(np.intp))
             px = pc - x
-            close = np.einsum("ij,ij->i", px, px) < r2
+            close = _sq_norm(px) < r2
             if close.any():
                 c = cand[close]
                 new_near = pc[close] + 0.5 * px[close]  # p + (p - x)/2
@@ -565,7 +686,7 @@ def _jacobi_plain(P, geo, r, max_it, stop_on_stall, window, tol):
         if cand.size:
             x = geo.nearest_outside(flat[cand], idx[cand])
             px = P[cand] - x
-            close = np.einsum("ij,ij->i", px, px) < r * r
+            close = _sq_norm(px) < r * r
             c = cand[close]
             near[c] = True
             step[c] = 0.5 * px[close]  # p + (p - x)/2

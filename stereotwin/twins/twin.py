@@ -5,11 +5,13 @@
 default ``count_rule="silhouette"``), :func:`~stereotwin.twins.packing.pack_spheres`
 (``n = round(n_scale 3 V / (4 pi r^3))`` of the domain, §2.4),
 :func:`~stereotwin.twins.closing.close_packing`,
-:func:`~stereotwin.twins.closing.fill_cavities` (default) and
+:func:`~stereotwin.twins.cavities.cavity_voxels` (filled in place, default) and
 :func:`~stereotwin.twins.descriptors3d.describe_voxels`, timing each stage, and
-compares the twin with its hull (:attr:`Twin.size_fidelity`). The domain's distance
-transform is dropped before the closing so that the peak memory is that of the larger
-of the two stages, not their sum.
+compares the twin with its hull (:attr:`Twin.size_fidelity`). Memory: the hull is
+measured (volume, silhouettes) and dropped before the domain is voxelised, the domain
+and its distance transform before the closing, and cavities are filled in place, so
+that the peak is that of the packing stage (the domain's float32 distance transform)
+rather than a sum of stages (docs/twins.md).
 """
 
 from __future__ import annotations
@@ -20,7 +22,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from stereotwin.errors import ParameterError
-from stereotwin.twins.closing import close_packing, fill_cavities as _fill_cavities
+from stereotwin.twins.cavities import cavity_voxels
+from stereotwin.twins.closing import close_packing
 from stereotwin.twins.descriptors3d import describe_voxels
 from stereotwin.twins.packing import (
     DEFAULT_COUNT_RULE, Packing, check_count_rule, hull_distance_vox, pack_spheres,
@@ -98,6 +101,7 @@ def build_twin(
     packing_options: dict | None = None,
     count_rule: str = DEFAULT_COUNT_RULE,
     fill_cavities: bool = True,
+    closing_method: str = "auto",
 ) -> Twin:
     """Build one twin from a hull radius function.
 
@@ -130,6 +134,9 @@ def build_twin(
         Keep the hull voxels in the result (for projections of the hull).
     parallel : int
         Threads for the distance transforms.
+    closing_method : {"auto", "paint", "two_edt"}
+        :func:`~stereotwin.twins.closing.close_packing`'s method (the same voxels;
+        ``"two_edt"`` is the implementation before, kept as the reference).
     packing_options : dict, optional
         Further keyword arguments of :func:`pack_spheres`.
 
@@ -145,9 +152,13 @@ def build_twin(
     t0 = time.perf_counter()
     table = as_radius_table(radius)
     hull, hull_origin = voxelize_hull(table, voxel_size_nm=v)
+    hull_volume = float(np.count_nonzero(hull)) * v**3
+    hull_proj = _axis_projection_areas(hull)
     if count_rule == "paper":
         domain, domain_origin, margin = hull, hull_origin, 0.0
     else:
+        if not keep_hull:
+            hull = hull_origin = None  # not held through the packing (peak memory)
         domain, domain_origin, margin = packing_domain(table, r_sphere_nm=r_sphere_nm,
                                                        voxel_size_nm=v, count_rule=count_rule)
     t["voxelize"] = time.perf_counter() - t0
@@ -162,27 +173,31 @@ def build_twin(
         **(packing_options or {}))
     t["pack"] = time.perf_counter() - t0
     del dist, domain
-    hull_volume = float(np.count_nonzero(hull)) * v**3
-    hull_proj = _axis_projection_areas(hull)
     if not keep_hull:
-        hull = None
-        hull_origin = None
+        hull = hull_origin = None
     t0 = time.perf_counter()
     closed, origin = close_packing(packing.centres_nm, r_sphere_nm, delta_nm,
-                                   voxel_size_nm=v, erosion=erosion, parallel=parallel)
+                                   voxel_size_nm=v, erosion=erosion, parallel=parallel,
+                                   method=closing_method)
     t["close"] = time.perf_counter() - t0
-    n_cav = n_fill = 0
+    n_cav = 0
+    cavities = np.zeros(0, dtype=np.int64)
     if fill_cavities:
         t0 = time.perf_counter()
-        filled, n_fill, n_cav = _fill_cavities(closed)
+        cavities, n_cav = cavity_voxels(closed)
+        closed.reshape(-1)[cavities] = True  # in place: the twin is held once
         t["fill_cavities"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    if n_fill:
-        open_area = describe_voxels(closed, v)["surface_area_nm2"]
-        closed = filled
     desc = describe_voxels(closed, v)
+    open_area = desc["surface_area_nm2"]
+    if cavities.size:  # the surface area with the voids kept, by emptying them again
+        flat = closed.reshape(-1)
+        flat[cavities] = False
+        open_area = describe_voxels(closed, v)["surface_area_nm2"]
+        flat[cavities] = True
     t["descriptors"] = time.perf_counter() - t0
     twin_proj = _axis_projection_areas(closed)
+    n_fill = int(cavities.size)
     fidelity = {
         "count_rule": count_rule, "margin_nm": margin, "hull_volume_nm3": hull_volume,
         "volume_ratio": desc["volume_nm3"] / hull_volume,

@@ -362,13 +362,13 @@ def voxelize_hull(
         state[sz, sy, sx] = _block_state(table, CZ[sz, sy, sx], CY[sz, sy, sx],
                                          CX[sz, sy, sx], h, lip, rho[sz, sy, sx])
     del CZ, CY, CX, rho, shell
-    # inside blocks: one broadcast copy (no intermediate repeats)
-    inside = (state == 1)[:, None, :, None, :, None]
-    full = np.broadcast_to(inside, (nb[0], block, nb[1], block, nb[2], block)).reshape(
-        nb[0] * block, nb[1] * block, nb[2] * block)
-    out = np.empty(shape, dtype=bool)  # a writable copy (block=1 reshapes to a view)
-    out[...] = full[: shape[0], : shape[1], : shape[2]]
-    del full
+    # inside blocks, one block row of planes at a time (a whole-grid broadcast copy
+    # would hold a second grid: 0.2 GiB at 60 nm)
+    inside = state == 1
+    out = np.empty(shape, dtype=bool)
+    for bz in range(nb[0]):
+        plane = np.repeat(np.repeat(inside[bz], block, axis=0), block, axis=1)
+        out[bz * block:(bz + 1) * block] = plane[None, : shape[1], : shape[2]]
     out_flat = out.reshape(-1)
     # first voxel index of each uncertain box; halve the boxes while they are >= 4 and
     # even (the same bound with the children's half diagonal), so that only a band of

@@ -67,7 +67,10 @@ def test_recovery_of_sphere_radius_and_closing():
     assert abs(params.delta_nm - delta_true) <= V + 0.1 * delta_true
     assert params.r_sphere_method == "direct" and params.r_sphere_statistic == "median"
     steps = params.bisection_trace
-    assert len(steps) == 5 and all(len(e["gammas"]) == 24 for e in steps)
+    # each step averages 2..8 hulls x 3 views, as many as its decision needed
+    assert len(steps) == 5 and all(len(e["gammas"]) == 3 * e["n_hulls_used"] for e in steps)
+    assert all(2 <= e["n_hulls_used"] <= 8 for e in steps)
+    assert params.n_closings == sum(e["n_hulls_used"] for e in steps)
 
 
 def test_simulated_roughness_falls_with_delta():

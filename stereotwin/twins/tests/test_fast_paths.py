@@ -24,7 +24,7 @@ def test_fast_jacobi_is_bit_identical_to_the_plain_loop(r, n):
     vox, origin = voxelize_hull(bumpy_radius_fn(3.5, 0.15), voxel_size_nm=V)
     kw = dict(voxel_size_nm=V, r_sphere_nm=r, n_spheres=n, origin_nm=origin, seed=5,
               max_iterations=150)
-    a = pack_spheres(vox, update="jacobi", **kw)
+    a = pack_spheres(vox, update="jacobi", backend="numpy", **kw)  # the vectorised loop, not numba
     b = pack_spheres(vox, update="jacobi_plain", **kw)
     assert np.array_equal(a.centres_nm, b.centres_nm)
     assert np.array_equal(a.moved, b.moved) and np.array_equal(a.overlap_nm, b.overlap_nm)
@@ -37,7 +37,7 @@ def test_fast_jacobi_guard_path_matches():
     vox[2:10, 2:28, 2:28] = True
     vox &= np.random.default_rng(0).random(vox.shape) > 0.15
     kw = dict(voxel_size_nm=V, r_sphere_nm=0.5, n_spheres=30, seed=1, max_iterations=60)
-    a = pack_spheres(vox, update="jacobi", **kw)
+    a = pack_spheres(vox, update="jacobi", backend="numpy", **kw)  # the vectorised loop, not numba
     b = pack_spheres(vox, update="jacobi_plain", **kw)
     assert a.guard_rejections > 0  # the path under test is exercised
     assert np.array_equal(a.centres_nm, b.centres_nm)
