@@ -12,6 +12,9 @@ with a one-pixel gap kept between particles. Measurements: docs/segmentation.md.
 
 ``_edge_fit_one`` is the per-particle definition (one crop, scipy's distance transform);
 ``_thickness_edges`` computes the same for all particles at once on a canvas of their boxes.
+``edge_profile='rim'`` replaces the straight line of ``t^2`` by a fit of the thickness itself
+with a linear rim and the point spread (:mod:`._edge_rim`), for rough, faceted and lumpy
+bodies whose thin rim the line stops short of.
 """
 
 from __future__ import annotations
@@ -174,15 +177,15 @@ def _group_median(k, v, n):
     return out
 
 
-def _thickness_edges(labels, raw, bg, model, *, band_px, max_offset_px, bboxes=None):
-    """:func:`_edge_fit_one` for every component at once, and the pixels each may grow into.
+def _edge_samples(labels, raw, bg, model, *, band_px, max_offset_px, bboxes=None):
+    """Per-pixel samples of every component's edge zone, all components at once.
 
     Every component's crop (its bounding box grown by ``M = _margin_px``) is copied into one
     canvas, crops ``M`` pixels apart (so each sees only its own crop within the distances
     used); three exact distance transforms of the canvas (``edt``) give, for each crop, the
     distances to its particle (inside and outside) and to the other particles in it; every
     per-pixel quantity is then a flat array with the component index of its crop, and the
-    per-component medians and line fits are grouped reductions.
+    per-component medians are grouped reductions.
 
     ``bboxes`` ((n, 4) int, ``(r0, c0, r1, c1)`` half-open, in label order of the present
     labels), when given, saves the ``find_objects`` pass.
@@ -190,10 +193,12 @@ def _thickness_edges(labels, raw, bg, model, *, band_px, max_offset_px, bboxes=N
     Returns
     -------
     dict
-        ``pids`` (n,), ``offset_px, ``se_px``, ``slope``, ``n_fit`` (n,) as
-        :func:`_edge_fit_one`; ``pooled_ring`` (eps, sd); and the candidate growth pixels:
-        ``grow_k`` (component index), ``grow_flat`` (flat image index), ``grow_d`` (distance
-        to the particle's threshold mask, px), ``grow_tau`` (thickness there).
+        ``pids`` (n,); ``eps``, ``sd`` (n,): each particle's ring background offset and noise
+        of the thickness; ``pooled_ring`` (eps, sd); the fit band: ``band_k`` (component
+        index), ``band_x`` (signed distance from the threshold edge, px, positive inside),
+        ``band_tau`` (thickness), ``band_flat`` (flat image index); and the candidate growth
+        pixels: ``grow_k``, ``grow_flat`` (flat image index), ``grow_d`` (distance to the
+        particle's threshold mask, px), ``grow_tau`` (thickness there).
     """
     import edt as _edt
 
@@ -211,12 +216,12 @@ def _thickness_edges(labels, raw, bg, model, *, band_px, max_offset_px, bboxes=N
         bboxes = np.asarray(bboxes, dtype=np.int64).reshape(-1, 4)
         pids = np.arange(1, bboxes.shape[0] + 1, dtype=np.int64)
     n = pids.size
-    empty = dict(pids=pids, offset_px=np.full(n, math.nan), se_px=np.full(n, math.nan),
-                 slope=np.full(n, math.nan), n_fit=np.zeros(n, dtype=np.int64),
-                 pooled_ring=(0.0, 0.0), grow_k=np.zeros(0, dtype=np.int64),
-                 grow_flat=np.zeros(0, dtype=np.int64), grow_d=np.zeros(0), grow_tau=np.zeros(0))
     if n == 0:
-        return empty
+        none_i, none_f = np.zeros(0, dtype=np.int64), np.zeros(0)
+        return dict(pids=pids, eps=none_f, sd=none_f, pooled_ring=(0.0, 0.0), band_k=none_i,
+                    band_x=none_f, band_tau=none_f, band_flat=none_i, grow_k=none_i,
+                    grow_flat=none_i,
+                    grow_d=none_f, grow_tau=none_f)
     r0, c0 = bboxes[:, 0] - M, bboxes[:, 1] - M
     r1, c1 = bboxes[:, 2] + M, bboxes[:, 3] + M
     # crops GAP px apart: a crop's pixels within RING_PX[1] of its particle see no pixel of
@@ -274,10 +279,25 @@ def _thickness_edges(labels, raw, bg, model, *, band_px, max_offset_px, bboxes=N
     eps = np.where(okr, eps, pooled[0])
     sd = np.where(okr, 1.4826 * mad, pooled[1])
 
-    # straight-line fit of t^2 against the signed distance, per component
     sel = free & (delta >= band_px[0]) & (delta <= band_px[1])
-    ks, x = k[sel], delta[sel]
-    y = (tau[sel] - eps[ks]) ** 2 - (sd * sd)[ks]   # eq:projection, t^2 ~ linear near the rim
+    gsel = free & bgnd
+    return dict(pids=pids, eps=eps, sd=sd, pooled_ring=pooled, band_k=k[sel],
+                band_x=delta[sel], band_tau=tau[sel], band_flat=gflat[sel],
+                grow_k=k[gsel], grow_flat=gflat[gsel],
+                grow_d=d_out[gsel], grow_tau=tau[gsel])
+
+
+def _fit_t2_lines(ks, x, tau, eps, sd, n):
+    """Straight-line fits of ``(t - eps)^2 - sd^2`` against ``x`` per component, and zeros.
+
+    Returns
+    -------
+    offset_px, se_px, slope : (n,) float
+        ``-x0`` (the line's zero, outward positive), its standard error, the slope
+        (``nan`` without a fit: fewer than ``MIN_FIT_PX`` pixels or a zero slope).
+    n_fit : (n,) int
+    """
+    y = (tau - eps[ks]) ** 2 - (sd * sd)[ks]   # eq:projection, t^2 ~ linear near the rim
     cnt = np.bincount(ks, minlength=n)
     safe = np.maximum(cnt, 1)
     mx = np.bincount(ks, weights=x, minlength=n) / safe
@@ -291,12 +311,45 @@ def _thickness_edges(labels, raw, bg, model, *, band_px, max_offset_px, bboxes=N
     with np.errstate(divide="ignore", invalid="ignore"):
         x0 = mx - my / b
         se = np.sqrt(s2 / (b * b) * (1.0 / safe + (x0 - mx) ** 2 / sxx))
-    offset = np.where(fit, -x0, math.nan)
-    se = np.where(fit, se, math.nan)
-    gsel = free & bgnd
-    return dict(pids=pids, offset_px=offset, se_px=se, slope=np.where(fit, b, math.nan),
-                n_fit=cnt.astype(np.int64), pooled_ring=pooled, grow_k=k[gsel],
-                grow_flat=gflat[gsel], grow_d=d_out[gsel], grow_tau=tau[gsel])
+    return (np.where(fit, -x0, math.nan), np.where(fit, se, math.nan),
+            np.where(fit, b, math.nan), cnt.astype(np.int64))
+
+
+def _thickness_edges(labels, raw, bg, model, *, band_px, max_offset_px, bboxes=None,
+                     profile="t2_line", psf_px=0.0):
+    """The edge fit of every component at once (:func:`_edge_samples`, then
+    :func:`_fit_t2_lines`, the vectorised :func:`_edge_fit_one`, or for ``profile='rim'``
+    :func:`._edge_rim.fit_rim_profiles` on the band :data:`._edge_rim.RIM_BAND_PX` with the
+    point spread ``psf_px``), and the pixels each may grow into.
+
+    Returns
+    -------
+    dict
+        ``pids`` (n,), ``offset_px, ``se_px``, ``slope`` (for ``'rim'``: the amplitude),
+        ``n_fit`` (n,) as :func:`_edge_fit_one`; ``rim_c`` (n,) for ``'rim'``;
+        ``pooled_ring`` (eps, sd); and the candidate growth pixels: ``grow_k`` (component
+        index), ``grow_flat`` (flat image index), ``grow_d`` (distance to the particle's
+        threshold mask, px), ``grow_tau`` (thickness there).
+    """
+    from ._edge_rim import RIM_BAND_PX, fit_rim_profiles
+
+    band = RIM_BAND_PX if profile == "rim" else band_px
+    smp = _edge_samples(labels, raw, bg, model, band_px=band, max_offset_px=max_offset_px,
+                        bboxes=bboxes)
+    n = smp["pids"].size
+    extra = {}
+    if profile == "rim":
+        offset, se, slope, rim_c, cnt = fit_rim_profiles(
+            smp["band_k"], smp["band_x"], smp["band_tau"], smp["eps"], n, psf_px=psf_px,
+            max_offset_px=max_offset_px, min_fit_px=MIN_FIT_PX)
+        extra["rim_c"] = rim_c
+    else:
+        offset, se, slope, cnt = _fit_t2_lines(smp["band_k"], smp["band_x"], smp["band_tau"],
+                                               smp["eps"], smp["sd"], n)
+    return dict(pids=smp["pids"], offset_px=offset, se_px=se, slope=slope, n_fit=cnt,
+                pooled_ring=smp["pooled_ring"], **extra, **{k: smp[k] for k in
+                                                            ("grow_k", "grow_flat", "grow_d",
+                                                             "grow_tau")})
 
 
 def _choose_offsets(offset_px, se_px, slope, max_offset_px):
@@ -371,7 +424,7 @@ def _grow(labels, grow_k, grow_flat, grow_d, grow_tau, pids, offset_px):
 
 
 def _apply_thickness_edge(labels, particles, *, raw, bg_map, model, band_px, max_offset_px,
-                          img, pixel_size_nm):
+                          img, pixel_size_nm, profile="t2_line", psf_nm=0.0):
     """Grow classified threshold components to their thickness edges; update the records.
 
     The decisions and the shape measures (solidity, cores, star defect, neighbours, thickness
@@ -394,7 +447,8 @@ def _apply_thickness_edge(labels, particles, *, raw, bg_map, model, band_px, max
     if [p.id for p in particles] != list(range(1, len(particles) + 1)):
         bboxes = None  # not the consecutive labels of the pipeline: find them
     res = _thickness_edges(labels, raw, bg_map, model, band_px=band_px,
-                           max_offset_px=max_offset_px, bboxes=bboxes)
+                           max_offset_px=max_offset_px, bboxes=bboxes, profile=profile,
+                           psf_px=psf_nm / pixel_size_nm)
     pids = res["pids"]
     n = pids.size
     corr = _noise_correlation_area(raw, bg_map, labels)
@@ -452,8 +506,8 @@ def _apply_thickness_edge(labels, particles, *, raw, bg_map, model, band_px, max
         warnings.append({
             "code": "edge_fit_fallback",
             "message": (f"{len(ids)} of {n} particles have no usable thickness-edge fit (fewer "
-                        f"than {MIN_FIT_PX} pixels in the band, t^2 not rising inwards, or an "
-                        f"offset beyond {max_offset_px} px): grown by the median offset of the "
+                        f"than {MIN_FIT_PX} pixels in the band, a thickness not rising inwards, or "
+                        f"an offset beyond {max_offset_px} px): grown by the median offset of the "
                         "others, with the spread between particles as uncertainty"),
             "n_particles": len(ids), "particle_ids": ids[:1000],
             "offset_px": float(np.median(used[fallback])),
@@ -469,4 +523,7 @@ def _apply_thickness_edge(labels, particles, *, raw, bg_map, model, band_px, max
         "edge_ring_noise": float(res["pooled_ring"][1]),
         "warnings": warnings,
     }
+    if "rim_c" in res:  # the rim model's median rim width c^2 (px) over the fitted particles
+        info["edge_rim_width_median_px"] = (float(np.median(res["rim_c"][good] ** 2))
+                                            if good.any() else math.nan)
     return grown, out, info

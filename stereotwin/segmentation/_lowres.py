@@ -24,6 +24,8 @@ def segment_lowres(
     edge: str = "thickness",
     edge_band_px: tuple[float, float] = (-1.0, 4.0),
     edge_max_offset_px: float = 6.0,
+    edge_profile: str = "t2_line",
+    edge_psf_nm: float = 0.5,
     local_k_sigma: float = 5.0,
     touch_k_sigma: float = 3.0,
     local_background_nm: float = 50.0,
@@ -75,10 +77,23 @@ def segment_lowres(
         2 px inside, areas ~18 % small). ``'local'``: a local-background threshold.
     edge_band_px : (lo, hi)
         ``edge='thickness'``: band of signed distance from the Otsu edge (px, positive
-        inside) whose pixels are fitted (``t^2`` linear in the distance).
+        inside) whose pixels are fitted by ``edge_profile='t2_line'`` (``t^2`` linear in the
+        distance; the rim profile has its own band).
     edge_max_offset_px : float
         ``edge='thickness'``: largest outward offset (px); a fit beyond it falls back to the
         median offset of the other particles (listed in ``parameters['warnings']``).
+    edge_profile : {'t2_line', 'rim'}
+        ``edge='thickness'``: the profile model. ``'t2_line'`` (default): ``t^2`` linear in
+        the distance, extrapolated to zero (smooth bodies). ``'rim'``: the thickness itself
+        fitted from 4 px outside to 3 px inside the Otsu edge by a square root with a
+        linear rim of fitted width, blurred by the point spread ``edge_psf_nm`` (rough,
+        faceted and lumpy bodies, whose thin rim the line stops short of: areas 0.92 /
+        0.89 of the true silhouettes with ``'t2_line'``, 0.99-1.00 with ``'rim'`` and the
+        right point spread; docs/segmentation.md).
+    edge_psf_nm : float
+        ``edge_profile='rim'``: Gaussian point-spread sigma of the image, nm (an instrument
+        calibration: the image cannot tell it from the rim's width; the edge moves
+        1.2-1.6 px outwards per px of point spread assumed too small).
     local_k_sigma : float
         ``edge='local'``: the edge is where the image departs from the local background
         by ``local_k_sigma`` times the background noise (of the smoothed image).
@@ -120,6 +135,7 @@ def segment_lowres(
         star_tolerance_px=star_tolerance_px,
         star_rays=star_rays, neighbour_gap_px=neighbour_gap_px, edge=edge,
         edge_band_px=edge_band_px, edge_max_offset_px=edge_max_offset_px,
+        edge_profile=edge_profile, edge_psf_nm=edge_psf_nm,
         local_k_sigma=local_k_sigma, touch_k_sigma=touch_k_sigma,
         local_background_nm=local_background_nm, thickness_model=thickness_model,
         thickness_misfit_max=thickness_misfit_max, connectivity=connectivity,

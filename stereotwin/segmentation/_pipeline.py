@@ -61,7 +61,7 @@ def _prepare(image, pixel_size_nm, *, smoothing_sigma_px, background_sigma_nm, p
              star_rays, neighbour_gap_px, edge, local_k_sigma, touch_k_sigma,
              local_background_nm, thickness_model, thickness_misfit_max, connectivity,
              fill_holes, core_neck_ratio_max=None, edge_band_px=(-1.0, 4.0),
-             edge_max_offset_px=6.0) -> dict:
+             edge_max_offset_px=6.0, edge_profile="t2_line", edge_psf_nm=0.5) -> dict:
     """Validation and the whole-image stages: smoothing, threshold, polarity, local background,
     edge, holes, labels and the touching test. Returns the labels, threshold, polarity,
     parameters, the keyword arguments of :func:`_measure` (the per-component stage) and, for
@@ -106,6 +106,9 @@ def _prepare(image, pixel_size_nm, *, smoothing_sigma_px, background_sigma_nm, p
     if len(band) != 2 or not all(math.isfinite(v) for v in band) or not band[0] + 2.0 <= band[1]:
         raise ParameterError(f"edge_band_px must be (lo, hi) with lo + 2 <= hi, got {edge_band_px!r}")
     edge_max_offset_px = _positive("edge_max_offset_px", edge_max_offset_px)
+    if edge_profile not in ("t2_line", "rim"):
+        raise ParameterError(f"edge_profile must be 't2_line' or 'rim', got {edge_profile!r}")
+    edge_psf_nm = _positive("edge_psf_nm", edge_psf_nm, allow_zero=True)
     if connectivity not in (1, 2):
         raise ParameterError(f"connectivity must be 1 (4-neighbours) or 2 (8-neighbours), got {connectivity!r}")
 
@@ -124,6 +127,8 @@ def _prepare(image, pixel_size_nm, *, smoothing_sigma_px, background_sigma_nm, p
         edge=edge,
         edge_band_px=list(band),
         edge_max_offset_px=edge_max_offset_px,
+        edge_profile=edge_profile,
+        edge_psf_nm=edge_psf_nm,
         local_k_sigma=local_k_sigma,
         local_background_nm=local_background_nm,
         touch_k_sigma=touch_k_sigma,
@@ -217,7 +222,8 @@ def _prepare(image, pixel_size_nm, *, smoothing_sigma_px, background_sigma_nm, p
         params["edge_thickness_model"] = edge_model
         edge_stage = dict(raw=raw, bg_map=bg_map, model=edge_model, band_px=band,
                           max_offset_px=edge_max_offset_px, img=img,
-                          pixel_size_nm=pixel_size_nm)
+                          pixel_size_nm=pixel_size_nm, profile=edge_profile,
+                          psf_nm=edge_psf_nm)
     measure = dict(
         labels=labels, img=img, pixel_size_nm=pixel_size_nm, params=params, n_touch=n_touch,
         work=work, bg_map=bg_map, thickness_model=thickness_model,
