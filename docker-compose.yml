@@ -23,7 +23,7 @@ services:
       context: .
       dockerfile: deploy/Dockerfile
     image: stereotwin:latest
-    command: ["uvicorn", "app.main:app", "--host", "0.0.0.0", "--port", "8000", "--timeout-graceful-shutdown", "25"]
+    command: ["uvicorn", "app.main:app", "--http", "app.api.timeouts:HeaderTimeoutProtocol", "--host", "0.0.0.0", "--port", "8000", "--timeout-graceful-shutdown", "25"]
     environment: *stereotwin-env
     volumes:
       - stereotwin-data:/data

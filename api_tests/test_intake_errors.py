@@ -92,12 +92,12 @@ def test_unknown_route_and_method_are_problems(client):
 
 
 def test_bearer_token(service_factory):
-    svc = service_factory(workers=0, STEREOTWIN_API_TOKEN="s3cret-token")
+    svc = service_factory(workers=0, STEREOTWIN_API_TOKEN="s3cret-token-0123456789")
     with svc.client() as c:
         r = c.get("/api/v1/images")
         assert_problem(r, 401)
         assert r.headers["www-authenticate"].startswith("Bearer")
         assert_problem(c.get("/api/v1/images", headers={"Authorization": "Bearer wrong"}), 401)
-        assert c.get("/api/v1/images", headers={"Authorization": "Bearer s3cret-token"}).status_code == 200
+        assert c.get("/api/v1/images", headers={"Authorization": "Bearer s3cret-token-0123456789"}).status_code == 200
         assert c.get("/healthz").status_code == 200 and c.get("/readyz").status_code == 200
     svc.stop()

@@ -142,11 +142,17 @@ def test_segmentation_errors(client, lowres_segmentation):
     assert_problem(client.post("/api/v1/segmentations", json={"image": "x"}), 422)
     assert_problem(client.post("/api/v1/segmentations", content=b"{not json", headers={"content-type": "application/json"}), 422)
     assert_problem(client.get("/api/v1/segmentations/seg_missing"), 404)
-    # A parameter the segmenter rejects fails the job (not retried) with its message.
-    wrong = client.post("/api/v1/segmentations", json={"image_id": image["id"], "parameters": {"solidity_min": 7}})
+    # A parameter the segmenter rejects is refused at POST (typed, bounded parameters).
+    refused = client.post("/api/v1/segmentations", json={"image_id": image["id"], "parameters": {"solidity_min": 7}})
+    assert [e["field"] for e in assert_problem(refused, 422)["errors"]] == ["parameters.solidity_min"]
+    # An image the segmenter cannot use fails the job (not retried) with its message: no particle
+    # of a high-resolution image is as large as most of the image.
+    hr = upload(client, highres_particle_tiff(), "highres", name="hr-none.tif").json()
+    too_large = {"min_area_nm2": 0.9 * hr["width"] * hr["height"] * hr["pixel_size_nm"] ** 2}
+    wrong = client.post("/api/v1/segmentations", json={"image_id": hr["id"], "parameters": too_large})
     assert wrong.status_code == 202
     job = wait_job(client, wrong.json()["job"]["id"], timeout=60)
-    assert job["state"] == "failed" and job["attempts"] == 1 and "solidity" in job["error"]
+    assert job["state"] == "failed" and job["attempts"] == 1 and "no particle" in job["error"]
     assert_problem(client.patch(f"/api/v1/segmentations/{wrong.json()['id']}", json={"include": [1]}), 409)
     assert_problem(client.get(f"/api/v1/segmentations/{wrong.json()['id']}/overlay.png"), 409)
 

@@ -10,7 +10,8 @@ import time
 
 from sqlalchemy import Connection, func, select, update
 
-from app.problems import Problem
+from app.core.db import MAX_SQL_INT
+from app.problems import Problem, redact_paths
 from app.queue import JobState
 from app.schema import images, jobs, model_inputs, models, particles, segmentations, twins, twinsets
 from app.schemas.common import iso, job_public_dict
@@ -27,7 +28,12 @@ def suffix_for_format(fmt: str | None) -> str:
 
 
 def _by_id(conn: Connection, table, row_id: str):
-    """The row of ``table`` with this id, or None."""
+    """The row of ``table`` with this id, or None.
+
+    An id with a NUL character names nothing (PostgreSQL would refuse it with an error).
+    """
+    if "\x00" in row_id:
+        return None
     return conn.execute(select(table).where(table.c.id == row_id)).first()
 
 
@@ -71,6 +77,14 @@ def require_image(conn: Connection, image_id: str):
 
 
 def list_rows(conn: Connection, table, *, limit: int, offset: int, where=None):
+    """One page of ``table`` (newest first) and the number of rows matching ``where``.
+
+    ``limit`` and ``offset`` beyond a 64-bit SQL integer are a 422 here as well as in the
+    routes' query types (:mod:`app.api.params`), so no driver ever sees them.
+    """
+    for name, value in (("limit", limit), ("offset", offset)):
+        if not 0 <= value <= MAX_SQL_INT:
+            raise Problem(422, "validation_error", f"{name} must be within 0..{MAX_SQL_INT}, not {value}")
     cond = [] if where is None else [where]
     total = conn.execute(select(func.count()).select_from(table).where(*cond)).scalar_one()
     rows = conn.execute(
@@ -82,6 +96,16 @@ def list_rows(conn: Connection, table, *, limit: int, offset: int, where=None):
 # ---------------------------------------------------------------------------- jobs
 def job_row(conn: Connection, job_id: str):
     return _by_id(conn, jobs, job_id)
+
+
+def job_public(row) -> dict:
+    """:func:`app.schemas.common.job_public_dict` with server paths redacted from the
+    free-text fields (``error``, ``message``): the last guard before a client sees them."""
+    out = job_public_dict(row)
+    for key in ("error", "message"):
+        if out[key]:
+            out[key] = redact_paths(out[key])
+    return out
 
 
 # ---------------------------------------------------------------------------- segmentations
@@ -111,7 +135,7 @@ def segmentation_public(conn: Connection, row, *, with_particles: bool = True) -
     job = job_row(conn, row.job_id)
     out = {
         "id": row.id, "image_id": row.image_id, "kind": row.kind, "status": job.state,
-        "parameters": row.parameters, "job": job_public_dict(job), "summary": row.summary,
+        "parameters": row.parameters, "job": job_public(job), "summary": row.summary,
         "r_sphere_nm": row.r_sphere_nm, "roughness": row.roughness,
         "particles": None, "accepted_ids": None,
         "overlay_url": f"/api/v1/segmentations/{row.id}/overlay.png",
@@ -182,7 +206,7 @@ def model_input_ids(conn: Connection, model_id: str, role: str) -> list[str]:
 def model_public(conn: Connection, row) -> dict:
     job = job_row(conn, row.job_id)
     return {
-        "id": row.id, "status": job.state, "job": job_public_dict(job), "parameters": row.parameters,
+        "id": row.id, "status": job.state, "job": job_public(job), "parameters": row.parameters,
         "lowres_segmentation_ids": model_input_ids(conn, row.id, "lowres"),
         "highres_segmentation_ids": model_input_ids(conn, row.id, "highres"),
         "curves": row.curves, "r_sphere_nm": row.r_sphere_nm, "delta_nm": row.delta_nm,
@@ -213,7 +237,7 @@ def twinset_public(conn: Connection, row) -> dict:
         if a.name.startswith("figure-") and a.name.endswith(".png")
     )
     return {
-        "id": row.id, "model_id": row.model_id, "status": job.state, "job": job_public_dict(job),
+        "id": row.id, "model_id": row.model_id, "status": job.state, "job": job_public(job),
         "count": row.count, "seed": row.seed, "voxel_size_nm": row.voxel_size_nm, "scenario": row.scenario,
         "summary": row.summary, "figures": figures, "provenance": row.provenance,
         "created_at": iso(row.created_at), "completed_at": iso(row.completed_at),

@@ -17,10 +17,13 @@ from fastapi.staticfiles import StaticFiles
 
 import stereotwin
 from app import problems
+from app.api.auth import BearerTokenMiddleware
+from app.api.decode_budget import DecodeBudget
 from app.api.limits import BodyLimitMiddleware
 from app.api.main import api_router
 from app.api.routes import health
 from app.api.routes.images import UPLOAD_PATHS
+from app.api.timeouts import BodyTimeoutMiddleware
 from app.core.config import Settings, get_settings
 from app.services import Services
 
@@ -36,7 +39,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
-        app.state.services = Services.open(settings)
+        app.state.services = Services.open(settings, serve_degraded=True)
         try:
             yield
         finally:
@@ -51,7 +54,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         docs_url="/docs",
     )
     problems.install(app)
+    app.state.decode_budget = DecodeBudget(settings.decode_budget_bytes, settings.decode_wait_seconds)
+    # Pure ASGI, outermost last: the token is checked on the headers before any body byte
+    # is read, then every body chunk is timed and counted.
     app.add_middleware(BodyLimitMiddleware, max_upload_bytes=settings.max_upload_bytes, upload_paths=UPLOAD_PATHS)
+    app.add_middleware(BodyTimeoutMiddleware, timeout_s=settings.body_timeout_seconds)
+    app.add_middleware(BearerTokenMiddleware, token=settings.api_token)
     app.include_router(health.router)
     app.include_router(api_router)
 

@@ -29,6 +29,12 @@ Retries
     :meth:`Queue.fail` with ``retryable=True`` queues the job again after
     ``backoff * 2**(attempts - 1)`` seconds (at most ``backoff_max``) while attempts
     remain; otherwise the job is ``failed`` with the error stored.
+Permanent failures
+    :meth:`Queue.fail` with ``retryable=False`` ends the job ``failed`` at once, whatever
+    attempts remain (an input the science rejects, memory a budget refuses, a corrupt or
+    missing input file, a time limit: another attempt would fail the same way); its
+    message says it was not retried. A cancellation asked for meanwhile wins
+    (``cancelled``). Only a person's :meth:`Queue.retry` runs such a job again.
 Cancellation
     A queued job is cancelled at once; a running one gets ``cancel_requested`` and
     its worker learns it from the next heartbeat reply (:class:`HeartbeatReply`),
@@ -59,6 +65,7 @@ from typing import Any
 from sqlalchemy import Connection, and_, bindparam, case, func, literal, select, true, update
 
 from app.core.db import Database
+from app.redact import redact_paths
 from app.schema import job_events, jobs
 
 
@@ -364,11 +371,15 @@ class Queue:
             elif retryable and row.attempts < row.max_attempts:
                 new_state = JobState.queued
                 values = dict(run_after=now + delay, message=f"attempt {row.attempts} failed; retry in {delay:.3g} s")
+            elif not retryable:
+                new_state = JobState.failed
+                values = dict(finished_at=now, message="failed; not retried (another attempt would fail the same way)")
             else:
-                new_state, values = JobState.failed, dict(finished_at=now, message="failed")
+                new_state = JobState.failed
+                values = dict(finished_at=now, message=f"failed on all {row.attempts} attempts")
             conn.execute(
                 update(jobs).where(self._guard(lease)).values(
-                    state=new_state.value, error=error, lease_token=None, lease_expires_at=None,
+                    state=new_state.value, error=redact_paths(error), lease_token=None, lease_expires_at=None,
                     updated_at=now, **values,
                 )
             )
@@ -411,6 +422,16 @@ class Queue:
             return conn.execute(stmt).first()
         with self.db.read() as c:
             return c.execute(stmt).first()
+
+    def unfinished_jobs(self) -> dict[str, tuple[str, int]]:
+        """``{job_id: (state, attempts)}`` of the queued and running jobs: those whose
+        files (scratch, checkpoints) may still be used."""
+        with self.db.read() as conn:
+            rows = conn.execute(
+                select(jobs.c.id, jobs.c.state, jobs.c.attempts)
+                .where(jobs.c.state.in_([JobState.queued.value, JobState.running.value]))
+            ).all()
+        return {r.id: (r.state, int(r.attempts)) for r in rows}
 
     def get_fast(self, job_id: str):
         """:meth:`get` for the polling route (see :meth:`Database.fetch_one_fast`)."""

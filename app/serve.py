@@ -1,6 +1,7 @@
 """``python -m app.serve``: the API and one worker on the embedded default.
 
-Starts uvicorn (``app.main:app``) and ``python -m worker`` as subprocesses sharing the
+Starts uvicorn (``app.main:app``, with the header-timeout protocol of
+``app.api.timeouts``) and ``python -m worker`` as subprocesses sharing the
 settings of the environment (default: SQLite and files under ``./data``). The schema
 is migrated once here first, so the two never race on it. Ctrl-C or SIGTERM stops
 both gracefully: each child gets one SIGTERM (the worker finishes its step and
@@ -16,6 +17,9 @@ import signal
 import subprocess
 import sys
 import time
+
+#: uvicorn's HTTP protocol with a header timeout (``STEREOTWIN_HEADER_TIMEOUT_SECONDS``).
+HTTP_PROTOCOL = "app.api.timeouts:HeaderTimeoutProtocol"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -39,7 +43,8 @@ def main(argv: list[str] | None = None) -> int:
     children: list[tuple[str, subprocess.Popen]] = [(
         "api",
         subprocess.Popen([sys.executable, "-m", "uvicorn", "app.main:app", "--host", host, "--port", str(port),
-                          "--log-level", settings.log_level, "--timeout-graceful-shutdown", str(int(args.grace))],
+                          "--http", HTTP_PROTOCOL, "--log-level", settings.log_level,
+                          "--timeout-graceful-shutdown", str(int(args.grace))],
                          start_new_session=True),
     )]
     for i in range(args.workers):

@@ -42,4 +42,4 @@ HEALTHCHECK --interval=15s --timeout=5s --start-period=20s --retries=3 \
 
 # SIGTERM: uvicorn stops accepting, drains open requests (at most 25 s), then exits.
 STOPSIGNAL SIGTERM
-CMD ["uvicorn", "app.main:app", "--host", "0.0.0.0", "--port", "8000", "--timeout-graceful-shutdown", "25"]
+CMD ["uvicorn", "app.main:app", "--http", "app.api.timeouts:HeaderTimeoutProtocol", "--host", "0.0.0.0", "--port", "8000", "--timeout-graceful-shutdown", "25"]

@@ -1,9 +1,12 @@
 """``python -m worker`` / ``stereotwin-worker``: run one worker process.
 
 Settings come from the environment (``STEREOTWIN_*``, see :mod:`app.core.config`).
-SIGTERM or SIGINT stops it gracefully: the running job finishes its current step and
-is released to the queue (or completes); a second signal exits at once, and the
-job's lease then expires and another worker takes it.
+SIGTERM or SIGINT stops it gracefully within about a second: the fit stops at its next
+step (after writing its checkpoint), long steps running in child processes (segmentation,
+twins) are killed, finished twins are kept, and the job is released to the queue (or
+completes); a second signal exits at once, and the job's lease then expires and another
+worker takes it. The children die with the worker, even under ``kill -9``
+(:mod:`worker.procs`).
 """
 
 from __future__ import annotations
@@ -23,8 +26,10 @@ def main(argv: list[str] | None = None) -> int:
                         help="health check: exit 0 if the database is reachable with a current schema and "
                              "the data directory is writable, else 1 (for container health checks)")
     parser.add_argument("--remove-orphans", type=float, metavar="HOURS", default=None,
-                        help="delete artefact files without a database row (left by killed workers) "
-                             "older than HOURS, then exit")
+                        help="delete what no queued or running job will use, older than HOURS, then exit: "
+                             "artefact files without a database row, scratch folders of attempts that "
+                             "ended, job folders (checkpoints, kept twins) of jobs that ended, temporary "
+                             "uploads (worker/cleanup.py)")
     args = parser.parse_args(argv)
 
     from app.core.config import Settings
@@ -55,38 +60,32 @@ def main(argv: list[str] | None = None) -> int:
 
 def remove_orphans(settings, hours: float) -> int:
     from app.services import Services
+    from worker.cleanup import remove_orphans as remove
 
     services = Services.open(settings)
     try:
-        with services.db.read() as conn:
-            removed = services.store.remove_orphans(conn, older_than_s=hours * 3600)
+        removed = remove(services, older_than_s=hours * 3600)
     finally:
         services.close()
     for p in removed:
         print(f"removed {p}")
-    print(f"{len(removed)} orphan file(s) removed")
+    print(f"{len(removed)} orphan file(s) or folder(s) removed")
     return 0
 
 
 def check(settings) -> int:
-    import tempfile
-
+    """Container health check: the same readiness checks as ``GET /readyz``."""
     from app.core.db import Database
-    from app.schema import SCHEMA_VERSION, current_version
+    from app.services import readiness_checks
 
+    db = Database(settings.resolved_database_url)
     try:
-        db = Database(settings.resolved_database_url)
-        with db.read() as conn:
-            version = current_version(conn)
+        checks = readiness_checks(settings, db)
+    finally:
         db.dispose()
-        fd, path = tempfile.mkstemp(dir=settings.tmp_dir, prefix=".check-")
-        os.close(fd)
-        os.unlink(path)
-    except Exception as exc:
-        print(f"not ready: {type(exc).__name__}: {exc}", file=sys.stderr)
-        return 1
-    if version != SCHEMA_VERSION:
-        print(f"not ready: schema version {version}, expected {SCHEMA_VERSION}", file=sys.stderr)
+    failing = {name: state for name, state in checks.items() if state != "ok"}
+    if failing:
+        print("not ready: " + "; ".join(f"{name}: {state}" for name, state in failing.items()), file=sys.stderr)
         return 1
     print("ok")
     return 0

@@ -9,10 +9,16 @@ transaction guarded by the lease token (:meth:`app.queue.Queue.complete`). If th
 lease was lost meanwhile nothing is written and the stored files are deleted; a
 killed worker leaves at most orphan files without rows (see :mod:`app.storage`).
 
-Stopping: :meth:`Worker.stop` (SIGTERM / SIGINT) makes ``ctx.should_stop()`` true; a
+Stopping: :meth:`Worker.stop` (SIGTERM / SIGINT), a cancellation, a lost lease or the
+job kind's time limit (``<kind>_time_limit_s``) make ``ctx.should_stop()`` true; a
 handler checks it between steps (the fit passes it to ``fit_hull_model``, which
-checkpoints) and raises :class:`JobInterrupted`; the slot then releases the job to
-the queue (or acknowledges a cancellation), so nothing stays ``running``.
+checkpoints), long steps run where they can be killed (:mod:`worker.child`,
+:mod:`worker.twinpool`), and :class:`JobInterrupted` ends the handler; the slot then
+releases the job to the queue, acknowledges the cancellation or fails the job for good
+(time limit), so nothing stays ``running``. Failures that another attempt would repeat
+are not retried (:func:`worker.errors.permanent_reason`). When a job ends (succeeded,
+failed or cancelled) its scratch folder and its job folder (checkpoint, kept twins) are
+removed; a job that goes back to the queue keeps its job folder.
 """
 
 from __future__ import annotations
@@ -31,9 +37,10 @@ from pathlib import Path
 from sqlalchemy import Connection
 
 from app.core.config import Settings
-from app.queue import Lease
+from app.queue import TERMINAL_STATES, Lease
 from app.services import Services
-from app.storage import StoredFile
+from app.storage import StoredFile, new_id
+from worker.errors import TimeLimitExceeded, permanent_reason
 
 log = logging.getLogger("stereotwin.worker")
 
@@ -68,12 +75,21 @@ class JobContext:
         self.stored: list[StoredFile] = []
         self._last_progress = 0.0
         self.completing = False
-        self.scratch_dir = services.settings.tmp_dir / f"job-{lease.job_id}-{lease.attempts}"
-        self.scratch_dir.mkdir(parents=True, exist_ok=True)
+        self.started = time.monotonic()
+        self.time_limit_s = time_limit_s(self.settings, lease.kind)
+        self.scratch_dir = scratch_dir(self.settings, lease.job_id, lease.attempts)
+        shutil.rmtree(self.scratch_dir, ignore_errors=True)  # left by a killed attempt of the same number
+        self.scratch_dir.mkdir(parents=True)
 
     # ---- stopping
+    @property
+    def timed_out(self) -> bool:
+        """The attempt has run longer than its kind's time limit."""
+        return self.time_limit_s is not None and time.monotonic() - self.started > self.time_limit_s
+
     def should_stop(self) -> bool:
-        return self._shutdown.is_set() or self.cancel_requested.is_set() or self.lease_lost.is_set()
+        return (self._shutdown.is_set() or self.cancel_requested.is_set() or self.lease_lost.is_set()
+                or self.timed_out)
 
     def check(self) -> None:
         """Raise :class:`JobInterrupted` if the job must stop."""
@@ -100,19 +116,33 @@ class JobContext:
 
     # ---- files
     @property
-    def checkpoint_path(self) -> Path:
-        """Where a long job keeps its checkpoint, stable across attempts (keyed by job id)."""
-        d = self.settings.checkpoint_dir / self.job_id
+    def job_dir(self) -> Path:
+        """The job's folder, stable across attempts (keyed by job id): checkpoint, kept twins."""
+        d = job_dir(self.settings, self.job_id)
         d.mkdir(parents=True, exist_ok=True)
-        return d / "checkpoint.pt"
+        return d
+
+    @property
+    def checkpoint_path(self) -> Path:
+        """Where a long job keeps its checkpoint (in :attr:`job_dir`)."""
+        return self.job_dir / "checkpoint.pt"
+
+    def _new_artefact_id(self) -> str:
+        """A fresh artefact id, noted in the attempt's scratch folder before its file exists,
+        so that ``--remove-orphans`` can tell a running job's uncommitted files."""
+        artefact_id = new_id("art")
+        with open(self.scratch_dir / STORED_MANIFEST, "a") as fh:
+            fh.write(artefact_id + "\n")
+        return artefact_id
 
     def store_bytes(self, data: bytes, suffix: str) -> StoredFile:
-        stored = self.services.store.put_bytes(data, suffix=suffix)
+        stored = self.services.store.put_bytes(data, suffix=suffix, artefact_id=self._new_artefact_id())
         self.stored.append(stored)
         return stored
 
     def store_file(self, path: Path, suffix: str) -> StoredFile:
-        stored = self.services.store.put_file(path, suffix=suffix, move=True)
+        stored = self.services.store.put_file(path, suffix=suffix, move=True, artefact_id=self._new_artefact_id())
+        os.utime(self.services.store.path(stored.relpath))  # a moved file's age starts now
         self.stored.append(stored)
         return stored
 
@@ -126,6 +156,24 @@ class JobContext:
 
 
 Handler = Callable[[JobContext], JobOutcome]
+
+#: File in an attempt's scratch folder listing the artefact ids it stored (one a line).
+STORED_MANIFEST = "stored-artefacts.txt"
+
+
+def scratch_dir(settings: Settings, job_id: str, attempt: int) -> Path:
+    """Scratch folder of one attempt of a job (removed when the attempt ends)."""
+    return settings.tmp_dir / f"job-{job_id}-{attempt}"
+
+
+def job_dir(settings: Settings, job_id: str) -> Path:
+    """Folder kept across a job's attempts (removed when the job ends)."""
+    return settings.checkpoint_dir / job_id
+
+
+def time_limit_s(settings: Settings, kind: str) -> float | None:
+    """The setting ``<kind>_time_limit_s`` (None for a kind without one)."""
+    return getattr(settings, f"{kind}_time_limit_s", None)
 
 
 class Worker:
@@ -209,58 +257,84 @@ class Worker:
 
     def run_one(self, lease: Lease) -> str:
         """Run one claimed job to its end; return what happened (for logs and tests)."""
-        from stereotwin.errors import StereoTwinError
-
-        queue = self.services.queue
         ctx = JobContext(self.services, lease, self)
         done = threading.Event()
         hb = threading.Thread(target=self._heartbeat, args=(ctx, done), name=f"hb-{lease.job_id}", daemon=True)
         hb.start()
         log.info("job %s (%s) attempt %d started", lease.job_id, lease.kind, lease.attempts)
-        t0 = time.monotonic()
+        outcome = "error"
         try:
-            handler = self.handlers[lease.kind]
-            try:
-                outcome = handler(ctx)
-                # A finished result is committed even while the worker stops; only a
-                # cancellation or a lost lease discards it.
-                if ctx.cancel_requested.is_set() or ctx.lease_lost.is_set():
-                    raise JobInterrupted()
-            except JobInterrupted:
-                ctx.discard_files()
-                if ctx.lease_lost.is_set():
-                    return "lease_lost"
-                if ctx.cancel_requested.is_set():
-                    queue.acknowledge_cancel(lease)
-                    return "cancelled"
-                queue.release(lease)
-                return "released"
-            except StereoTwinError as exc:
-                ctx.discard_files()
-                queue.fail(lease, f"{exc.code}: {exc}", retryable=False)
-                log.info("job %s rejected its input: %s", lease.job_id, exc)
-                return "failed"
-            except Exception as exc:
-                ctx.discard_files()
-                log.error("job %s failed:\n%s", lease.job_id, traceback.format_exc())
-                state = queue.fail(lease, f"{type(exc).__name__}: {exc}", retryable=True)
-                return f"error->{state}"
-            ctx.completing = True
-            try:
-                ok = queue.complete(lease, outcome.result, outcome.write)
-            except Exception as exc:
-                ctx.discard_files()
-                log.error("job %s: writing the result failed:\n%s", lease.job_id, traceback.format_exc())
-                queue.fail(lease, f"writing the result failed: {type(exc).__name__}: {exc}", retryable=True)
-                return "error"
-            if not ok:
-                ctx.discard_files()
-                log.warning("job %s: lease lost before completion; result discarded", lease.job_id)
-                return "lease_lost"
-            log.info("job %s succeeded in %.2f s", lease.job_id, time.monotonic() - t0)
-            shutil.rmtree(self.settings.checkpoint_dir / lease.job_id, ignore_errors=True)
-            return "succeeded"
+            outcome = self._execute(ctx)
+            return outcome
         finally:
             done.set()
             hb.join(timeout=5)
             ctx.cleanup()
+            if outcome != "lease_lost":
+                self._remove_job_dir_if_ended(lease.job_id)
+
+    def _remove_job_dir_if_ended(self, job_id: str) -> None:
+        """Remove the job folder once the job has ended (by its state in the database)."""
+        try:
+            row = self.services.queue.get(job_id)
+        except Exception:  # the database is away; --remove-orphans will do it later
+            log.warning("job %s: could not read its state to clean up", job_id, exc_info=True)
+            return
+        if row is not None and row.state in TERMINAL_STATES:
+            shutil.rmtree(job_dir(self.settings, job_id), ignore_errors=True)
+
+    def _execute(self, ctx: JobContext) -> str:
+        queue, lease = self.services.queue, ctx.lease
+        t0 = time.monotonic()
+        try:
+            outcome = self.handlers[lease.kind](ctx)
+            # A finished result is committed even while the worker stops; only a
+            # cancellation or a lost lease discards it.
+            if ctx.cancel_requested.is_set() or ctx.lease_lost.is_set():
+                raise JobInterrupted()
+        except Exception as exc:
+            ctx.discard_files()
+            if isinstance(exc, JobInterrupted) or ctx.should_stop():
+                return self._interrupted(ctx)  # an error after a stop request is its echo (killed children)
+            reason = permanent_reason(exc)
+            if reason is not None:
+                log.info("job %s failed for good: %s", lease.job_id, reason)
+                return _state_outcome(queue.fail(lease, reason, retryable=False))
+            log.error("job %s failed:\n%s", lease.job_id, traceback.format_exc())
+            return f"error->{queue.fail(lease, f'{type(exc).__name__}: {exc}', retryable=True)}"
+        ctx.completing = True
+        try:
+            ok = queue.complete(lease, outcome.result, outcome.write)
+        except Exception as exc:
+            ctx.discard_files()
+            log.error("job %s: writing the result failed:\n%s", lease.job_id, traceback.format_exc())
+            queue.fail(lease, f"writing the result failed: {type(exc).__name__}: {exc}", retryable=True)
+            return "error"
+        if not ok:
+            ctx.discard_files()
+            log.warning("job %s: lease lost before completion; result discarded", lease.job_id)
+            return "lease_lost"
+        log.info("job %s succeeded in %.2f s", lease.job_id, time.monotonic() - t0)
+        return "succeeded"
+
+    def _interrupted(self, ctx: JobContext) -> str:
+        """End a job that stopped early: dropped (lease lost), cancelled, over its time
+        limit (failed for good) or released to the queue (worker stopping)."""
+        queue, lease = self.services.queue, ctx.lease
+        if ctx.lease_lost.is_set():
+            return "lease_lost"
+        if ctx.cancel_requested.is_set():
+            queue.acknowledge_cancel(lease)
+            return "cancelled"
+        if ctx.timed_out:
+            exc = TimeLimitExceeded(lease.kind, ctx.time_limit_s, time.monotonic() - ctx.started)
+            log.warning("job %s: %s", lease.job_id, exc)
+            return _state_outcome(queue.fail(lease, f"{exc.code}: {exc}", retryable=False))
+        queue.release(lease)
+        row = queue.get(lease.job_id)
+        return "cancelled" if row is not None and row.state == "cancelled" else "released"
+
+
+def _state_outcome(state: str | None) -> str:
+    """The outcome word of a :meth:`~app.queue.Queue.fail` that returned ``state``."""
+    return "lease_lost" if state is None else ("failed" if state == "failed" else state)

@@ -1,11 +1,10 @@
-"""The /api/v1 router: one sub-router per resource, all behind the optional token."""
+"""The /api/v1 router: one sub-router per resource (the token is checked by ``app.api.auth``)."""
 
-from fastapi import APIRouter, Depends
+from fastapi import APIRouter
 
-from app.api.deps import require_token
 from app.api.routes import images, jobs, models, segmentations, twinsets
 
-api_router = APIRouter(prefix="/api/v1", dependencies=[Depends(require_token)])
+api_router = APIRouter(prefix="/api/v1")
 # jobs first: GET /jobs/{id} is the hot polling route and routes match in order
 for module in (jobs, images, segmentations, models, twinsets):
     api_router.include_router(module.router)

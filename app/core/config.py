@@ -9,19 +9,35 @@ API token, so a deployment never ends up open by accident.
 
 from __future__ import annotations
 
+import os
+import re
 from functools import lru_cache
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field, SecretStr, model_validator
+from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
+
+#: Shortest accepted ``STEREOTWIN_API_TOKEN``.
+MIN_TOKEN_CHARS = 16
+# RFC 6750 b64token (RFC 7235 token68): what a Bearer credential may consist of.
+_TOKEN68 = re.compile(r"[A-Za-z0-9\-._~+/]+=*")
+
+
+def half_the_memory_bytes() -> int:
+    """Half of this host's physical memory (8 GiB where it cannot be read)."""
+    try:
+        return os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE") // 2
+    except (ValueError, OSError, AttributeError):
+        return 8 << 30
 
 
 class Settings(BaseSettings):
     """All knobs of the API and the worker (environment prefix ``STEREOTWIN_``)."""
 
     model_config = SettingsConfigDict(
-        env_prefix="STEREOTWIN_", env_file=".env", extra="ignore", frozen=True
+        env_prefix="STEREOTWIN_", env_file=".env", extra="ignore", frozen=True,
+        hide_input_in_errors=True,  # a refused token must not end up in a log
     )
 
     environment: Literal["development", "production"] = "development"
@@ -33,8 +49,24 @@ class Settings(BaseSettings):
     max_image_pixels: int = Field(
         8192 * 8192, gt=0, description="Largest accepted width x height of an image (intake default)."
     )
+    min_free_disk_bytes: int = Field(
+        1 << 30, ge=0, description="Readiness fails when the data directory's filesystem has less free space."
+    )
     api_token: SecretStr | None = Field(
-        None, description="Bearer token required on /api/v1 when set."
+        None, description="Bearer token required on /api/v1 when set (at least 16 characters, RFC 6750 token68)."
+    )
+    decode_budget_bytes: int = Field(
+        1 << 30, gt=0,
+        description="Memory all concurrent upload decodes may hold together (413 for one image above it).",
+    )
+    decode_wait_seconds: float = Field(
+        10.0, ge=0, description="How long an upload waits for decode memory before a 503 with Retry-After.",
+    )
+    header_timeout_seconds: float = Field(
+        10.0, gt=0, description="A connection must send its request line and headers within this (then 408 and close).",
+    )
+    body_timeout_seconds: float = Field(
+        30.0, gt=0, description="Longest pause between two chunks of a request body (then 408 and close).",
     )
     lease_seconds: float = Field(30.0, gt=0, description="A running job whose lease is not renewed for this long goes back to the queue.")
     heartbeat_seconds: float = Field(5.0, gt=0, description="How often a worker renews its lease.")
@@ -43,6 +75,21 @@ class Settings(BaseSettings):
     retry_backoff_seconds: float = Field(5.0, ge=0, description="Delay before retry n is base * 2**(n-1).")
     retry_backoff_max_seconds: float = Field(300.0, ge=0)
     poll_seconds: float = Field(0.5, gt=0, description="Idle worker's pause between claims.")
+    # Wall-clock limit of one attempt per job kind; a job over it is stopped and failed for good.
+    segmentation_time_limit_s: float = Field(
+        1800.0, gt=0, description="Longest run of a segmentation job (an 8192 x 8192 image takes minutes).")
+    fit_time_limit_s: float = Field(
+        6 * 3600.0, gt=0, description="Longest run of a fit job (the default fit takes minutes).")
+    twinset_time_limit_s: float = Field(
+        12 * 3600.0, gt=0, description="Longest run of a twin-set job (minutes per twin at 0.102 nm).")
+    noop_time_limit_s: float = Field(3600.0, gt=0, description="Longest run of a test ('noop') job.")
+    # Budgets of a job, checked at POST from stereotwin.budget's estimates (422 beyond).
+    job_memory_budget_bytes: int = Field(
+        default_factory=half_the_memory_bytes, gt=0,
+        description="Largest estimated allocation of one job process (a twin, the calibration); "
+                    "default half the host's memory.")
+    job_work_budget_s: float = Field(
+        12 * 3600.0, gt=0, description="Largest estimated work of one job, core-seconds (stereotwin.budget).")
     enable_test_jobs: bool = Field(
         False,
         description="Expose the built-in 'noop' job kind (POST /api/v1/jobs/noop), for tests and the bench only.",
@@ -50,6 +97,25 @@ class Settings(BaseSettings):
     host: str = "127.0.0.1"
     port: int = Field(8000, ge=1, le=65535)
     log_level: str = "info"
+
+    @field_validator("api_token")
+    @classmethod
+    def _token_is_strong(cls, token: SecretStr | None) -> SecretStr | None:
+        """A set token must be a usable bearer credential of >= 16 characters, in every environment."""
+        if token is None:
+            return None
+        value = token.get_secret_value()
+        if not value.strip():
+            raise ValueError("STEREOTWIN_API_TOKEN is set but empty; set a token of at least "
+                             f"{MIN_TOKEN_CHARS} characters, or unset it (development only)")
+        if len(value) < MIN_TOKEN_CHARS:
+            raise ValueError(f"STEREOTWIN_API_TOKEN has {len(value)} characters; at least "
+                             f"{MIN_TOKEN_CHARS} are required (e.g. python -c 'import secrets; "
+                             "print(secrets.token_urlsafe(32))')")
+        if not _TOKEN68.fullmatch(value):
+            raise ValueError("STEREOTWIN_API_TOKEN may hold only letters, digits and -._~+/ (then '=' "
+                             "padding), the characters of an RFC 6750 bearer token; no spaces")
+        return token
 
     @model_validator(mode="after")
     def _check(self) -> "Settings":

@@ -10,18 +10,124 @@ timeout), plain ``BEGIN`` (deferred) for reads, which never block in WAL mode.
 
 On PostgreSQL the same code runs unchanged; :meth:`Database.write` is an ordinary
 transaction and row locking is done by the queue's ``FOR UPDATE SKIP LOCKED``.
+
+Infrastructure faults (a database locked past the busy timeout, an exhausted pool, a
+full disk, a corrupted file, a server that went away) leave :class:`Database` as a
+:class:`DatabaseFault` naming the fault, which the API answers with 503 (507 for a full
+disk) instead of a 500; :func:`classify_fault` is the one place that knows the
+drivers' error codes.
 """
 
 from __future__ import annotations
 
 import json
+import sqlite3
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from types import SimpleNamespace
 
 from sqlalchemy import JSON, Boolean, Connection, Engine, Select, create_engine, event
+from sqlalchemy import exc as sa_exc
 
 SQLITE_BUSY_TIMEOUT_MS = 10_000
+
+MAX_SQL_INT = 2**63 - 1
+"""Largest integer SQLite and PostgreSQL store (signed 64 bits, ``BIGINT``)."""
+
+# Primary SQLite result codes (https://sqlite.org/rescode.html) -> fault kind.
+_SQLITE_FAULTS = {
+    3: "unavailable",   # SQLITE_PERM
+    5: "busy",          # SQLITE_BUSY
+    6: "busy",          # SQLITE_LOCKED
+    8: "unavailable",   # SQLITE_READONLY
+    10: "unavailable",  # SQLITE_IOERR
+    11: "corrupt",      # SQLITE_CORRUPT
+    13: "full",         # SQLITE_FULL
+    14: "unavailable",  # SQLITE_CANTOPEN
+    15: "busy",         # SQLITE_PROTOCOL (a WAL lock race that outlived its retries)
+    26: "corrupt",      # SQLITE_NOTADB
+}
+# PostgreSQL SQLSTATEs (exact, then by class) -> fault kind.
+_PG_FAULTS = {
+    "53100": "full", "53300": "busy", "55P03": "busy", "57014": "busy", "40001": "busy", "40P01": "busy",
+    "57P01": "unavailable", "57P02": "unavailable", "57P03": "unavailable", "58030": "unavailable",
+    "XX001": "corrupt", "XX002": "corrupt",
+}
+_PG_CLASS_FAULTS = {"08": "unavailable"}
+
+_FAULT_TEXT = {
+    "busy": "the database is busy (locked or out of connections for longer than the wait allows)",
+    "unavailable": "the database cannot be reached or opened",
+    "full": "the database's disk is full",
+    "corrupt": "the database file is corrupted; the operator has to restore it from a backup",
+}
+# Seconds a client should wait before retrying (None: no point in retrying soon).
+FAULT_RETRY_AFTER_S = {"busy": 1, "unavailable": 5, "full": None, "corrupt": None}
+
+
+class DatabaseFault(Exception):
+    """The database cannot serve the request now; not a bug of the caller.
+
+    Parameters
+    ----------
+    kind : {"busy", "unavailable", "full", "corrupt"}
+        What is wrong; ``retry_after_s`` follows from it.
+    reason : str
+        The driver's own words (e.g. ``"database is locked"``), never a file path.
+    """
+
+    def __init__(self, kind: str, reason: str) -> None:
+        self.kind = kind
+        self.reason = reason
+        self.retry_after_s = FAULT_RETRY_AFTER_S[kind]
+        super().__init__(f"{_FAULT_TEXT[kind]} ({reason})")
+
+
+def _driver_error(exc: BaseException) -> BaseException:
+    """The DBAPI exception inside a SQLAlchemy wrapper (or ``exc`` itself)."""
+    return getattr(exc, "orig", None) or exc
+
+
+def classify_fault(exc: BaseException) -> DatabaseFault | None:
+    """The :class:`DatabaseFault` an exception stands for, or None for anything else.
+
+    SQLite errors are read by their result code, PostgreSQL errors by SQLSTATE; a
+    SQLAlchemy pool timeout is ``busy``, a dropped connection ``unavailable``. Errors
+    that point at a bug (syntax, constraints, a missing column) give None.
+    """
+    if isinstance(exc, DatabaseFault):
+        return exc
+    if isinstance(exc, sa_exc.TimeoutError):
+        return DatabaseFault("busy", "no free database connection in the pool")
+    orig = _driver_error(exc)
+    if isinstance(orig, sqlite3.Error):
+        code = getattr(orig, "sqlite_errorcode", None)
+        kind = _SQLITE_FAULTS.get(code & 0xFF) if isinstance(code, int) else None
+        return DatabaseFault(kind, str(orig).splitlines()[0]) if kind else None
+    sqlstate = getattr(orig, "sqlstate", None) or getattr(orig, "pgcode", None)
+    if isinstance(sqlstate, str):
+        kind = _PG_FAULTS.get(sqlstate) or _PG_CLASS_FAULTS.get(sqlstate[:2])
+        return DatabaseFault(kind, f"SQLSTATE {sqlstate}") if kind else None
+    if isinstance(exc, sa_exc.DBAPIError) and exc.connection_invalidated:
+        return DatabaseFault("unavailable", "the connection was lost")
+    if isinstance(exc, sa_exc.OperationalError) and type(orig).__name__ == "OperationalError":
+        # psycopg raises a bare OperationalError (no SQLSTATE) when it cannot connect at all
+        return DatabaseFault("unavailable", type(orig).__module__.split(".")[0] + " could not connect")
+    return None
+
+
+@contextmanager
+def faults_as_database_fault() -> Iterator[None]:
+    """Re-raise infrastructure faults inside the block as :class:`DatabaseFault`."""
+    try:
+        yield
+    except DatabaseFault:
+        raise
+    except Exception as exc:
+        fault = classify_fault(exc)
+        if fault is None:
+            raise
+        raise fault from exc
 
 
 def make_engine(url: str, *, echo: bool = False) -> Engine:
@@ -78,16 +184,14 @@ class Database:
     @contextmanager
     def read(self) -> Iterator[Connection]:
         """A read transaction (a consistent snapshot), rolled back at the end."""
-        with self.engine.connect() as conn:
-            with conn.begin():
-                yield conn
+        with faults_as_database_fault(), self.engine.connect() as conn, conn.begin():
+            yield conn
 
     @contextmanager
     def write(self) -> Iterator[Connection]:
         """A write transaction: committed on success, rolled back on any exception."""
-        with self._write_engine.connect() as conn:
-            with conn.begin():
-                yield conn
+        with faults_as_database_fault(), self._write_engine.connect() as conn, conn.begin():
+            yield conn
 
     def fetch_one_fast(self, key: str, build: Callable[[], Select], params: dict) -> SimpleNamespace | None:
         """One row of a single-statement read on a raw DBAPI connection, or None.
@@ -110,15 +214,16 @@ class Database:
             self._fast_statements[key] = entry
         sql, order, json_cols, bool_cols = entry
         args = tuple(params[name] for name in order) if order is not None else params
-        raw = self.engine.raw_connection()
-        try:
-            cur = raw.cursor()
-            cur.execute(sql, args)
-            row = cur.fetchone()
-            names = [d[0] for d in cur.description]
-            cur.close()
-        finally:
-            raw.close()
+        with faults_as_database_fault():
+            raw = self.engine.raw_connection()
+            try:
+                cur = raw.cursor()
+                cur.execute(sql, args)
+                row = cur.fetchone()
+                names = [d[0] for d in cur.description]
+                cur.close()
+            finally:
+                raw.close()
         if row is None:
             return None
         out = dict(zip(names, row))

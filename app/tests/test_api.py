@@ -55,12 +55,12 @@ def test_noop_jobs_only_when_enabled(tmp_path):
 
 
 def test_token_protects_api_but_not_health(tmp_path):
-    with make_client(tmp_path, api_token="tok") as c:
+    with make_client(tmp_path, api_token="tok-0123456789abcdef") as c:
         r = c.get("/api/v1/jobs")
         is_problem(r, 401)
         assert r.headers["www-authenticate"].startswith("Bearer")
         is_problem(c.get("/api/v1/jobs", headers={"Authorization": "Basic dG9rOg=="}), 401)
-        assert c.get("/api/v1/jobs", headers={"Authorization": "Bearer tok"}).status_code == 200
+        assert c.get("/api/v1/jobs", headers={"Authorization": "Bearer tok-0123456789abcdef"}).status_code == 200
         assert c.get("/healthz").status_code == 200
         assert c.get("/readyz").status_code == 200
         assert c.get("/", follow_redirects=False).status_code in (200, 307)

@@ -23,4 +23,4 @@ def test_heartbeat_must_fit_twice_in_the_lease():
 def test_production_requires_a_token():
     with pytest.raises(ValidationError, match="API_TOKEN"):
         Settings(environment="production")
-    assert Settings(environment="production", api_token="t").api_token.get_secret_value() == "t"
+    assert Settings(environment="production", api_token="t" * 16).api_token.get_secret_value() == "t" * 16

@@ -125,6 +125,50 @@ def test_non_retryable_failure_fails_at_once(queue):
     assert queue.get(job).attempts == 1
 
 
+def test_permanent_failure_keeps_its_words_and_only_a_person_retries_it(queue, clock):
+    job = enqueue(queue, max_attempts=5)
+    lease = queue.claim("w")
+    error = "out_of_memory: the job needs more memory than this worker can allocate"
+    assert queue.fail(lease, error, retryable=False) == "failed"
+    row = queue.get(job)
+    assert row.state == "failed" and row.error == error and row.finished_at == clock.now
+    assert "not retried" in row.message and row.lease_token is None
+    clock.advance(3600)
+    assert queue.claim("w") is None  # 4 attempts were left, none is used
+    assert queue.fail(lease, "again", retryable=False) is None  # the lease ended with the job
+    assert queue.get(job).error == error
+    queue.retry(job)
+    again = queue.claim("w")
+    assert again.job_id == job and again.attempts == 1
+
+
+def test_permanent_failure_of_a_cancelled_job_ends_cancelled(queue):
+    job = enqueue(queue)
+    lease = queue.claim("w")
+    queue.cancel(job)
+    assert queue.fail(lease, "time_limit_exceeded: stopped after 10 s", retryable=False) == "cancelled"
+    assert queue.get(job).state == "cancelled"
+
+
+def test_exhausted_retries_say_how_many_attempts_failed(queue):
+    job = enqueue(queue, max_attempts=1)
+    assert queue.fail(queue.claim("w"), "boom") == "failed"
+    assert queue.get(job).message == "failed on all 1 attempts"
+
+
+def test_unfinished_jobs_are_the_queued_and_running_ones(queue, clock):
+    ids = []
+    for _ in range(4):
+        ids.append(enqueue(queue))
+        clock.advance(1)  # claims take the oldest first
+    queued, running, done, cancelled = ids
+    leases = {lease.job_id: lease for lease in (queue.claim("w") for _ in range(3))}
+    queue.release(leases[queued])  # back to the queue, attempt not counted
+    queue.complete(leases[done], {})
+    queue.cancel(cancelled)
+    assert queue.unfinished_jobs() == {queued: ("queued", 0), running: ("running", 1)}
+
+
 def test_complete_writes_result_in_the_same_transaction(queue):
     job = enqueue(queue)
     lease = queue.claim("w")

@@ -65,6 +65,11 @@ Choices the paper leaves open (see also ``docs/intake.md``):
   (``max - value``) so that larger is always brighter.
 * **Orientation.** Arrays are ``(row, col)`` as stored in the file; no format
   is flipped (MRC's y-up display convention is not applied).
+* **Validation without the float image.** :func:`scan_image` accepts and rejects
+  exactly what :func:`read_image` does but converts and checks row blocks, keeping
+  the samples in their stored type, and returns a box-binned preview instead of the
+  image; :func:`decode_cost_bytes` bounds its peak memory from the header, so the API
+  can reserve it before decoding (``docs/service.md``, upload memory).
 * **File objects** are read from their start (``seek(0)``); non-seekable
   streams are read into memory first.
 """
@@ -72,6 +77,7 @@ Choices the paper leaves open (see also ``docs/intake.md``):
 from __future__ import annotations
 
 from ._api import probe_image, read_image
+from ._scan import ImageScan, decode_cost_bytes, scan_image
 from ._constants import (
     DEFAULT_MAX_PIXELS,
     FORMATS,
@@ -89,9 +95,12 @@ __all__ = [
     "MAX_PIXEL_SIZE_NM",
     "FORMATS",
     "ImageInfo",
+    "ImageScan",
     "TEMImage",
+    "decode_cost_bytes",
     "probe_image",
     "read_image",
+    "scan_image",
     "validate_pixel_size_nm",
     "unit_to_nm",
 ]

@@ -1,24 +1,18 @@
-"""Public API: :func:`probe_image` / :func:`read_image` (format dispatch), grey conversion."""
+"""Public API: :func:`probe_image` / :func:`read_image` (format dispatch, decoding, checks)."""
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from stereotwin.errors import (
-    ConstantImageError,
-    CorruptImageError,
-    EmptyFileError,
-    MissingPixelSizeError,
-    NonFiniteImageError,
-    StereoTwinError,
-    UnsupportedFormatError,
-)
+from stereotwin.errors import EmptyFileError, MissingPixelSizeError, StereoTwinError
 
-from ._constants import _LUMA_RGB, DEFAULT_MAX_PIXELS, MIN_SIDE_PX
+from ._constants import DEFAULT_MAX_PIXELS, MIN_SIDE_PX
 from ._emd import _probe_emd
 from ._gatan import _probe_dm
+from ._gray import ValueCheck, block_rows, check_shape, gray_plan, row_blocks, to_gray_float32
 from ._mrc import _probe_mrc
 from ._pillow import _map_pillow_error, _probe_jpeg, _probe_png
 from ._source import _Header, _open_source, _sniff, _Stream
@@ -82,33 +76,6 @@ def probe_image(
         return _probe(st, max_pixels, min_side_px).info
 
 
-def _to_gray_float32(raw: np.ndarray) -> np.ndarray:
-    """(H, W) or (H, W, C) samples -> (H, W) float32 (BT.601 luma for colour)."""
-    raw = np.asarray(raw)
-    if raw.dtype == np.bool_:
-        raw = raw.astype(np.uint8)
-    if raw.ndim == 3:
-        if raw.shape[-1] in (3, 4):
-            rgb = raw[..., :3]
-            r, g, b = rgb[..., 0], rgb[..., 1], rgb[..., 2]
-            if np.array_equal(r, g) and np.array_equal(g, b):
-                raw = r
-            else:
-                wr, wg, wb = _LUMA_RGB
-                raw = wr * r.astype(np.float32) + wg * g.astype(np.float32) + wb * b.astype(np.float32)
-        elif raw.shape[-1] == 2:  # grey + alpha
-            raw = raw[..., 0]
-        else:
-            raise UnsupportedFormatError(
-                f"The image has {raw.shape[-1]} channels per pixel; only grey, RGB and RGBA are supported."
-            )
-    if raw.ndim != 2:
-        raise UnsupportedFormatError(
-            f"The image data has shape {raw.shape}, not a single 2D image."
-        )
-    return np.ascontiguousarray(raw, dtype=np.float32)
-
-
 def read_image(
     source: Any,
     *,
@@ -146,6 +113,30 @@ def read_image(
     ImageError subclasses, ParameterError
         As :func:`probe_image`; see ``docs/intake.md``.
     """
+    decoded = _decode(source, pixel_size_nm, max_pixels, min_side_px)
+    raw, info = decoded.raw, decoded.info
+    data = to_gray_float32(raw, gray_plan(raw))
+    check_shape(data.shape, info)
+    check = ValueCheck(raw.dtype)
+    for rows in row_blocks(data.shape[0], block_rows(data.shape[1])):
+        check.add(data[rows], raw[rows])
+    check.finish()
+    return TEMImage(data=data, pixel_size_nm=decoded.pixel_size_nm, pixel_size_source=decoded.pixel_size_source,
+                    info=info)
+
+
+@dataclass(frozen=True, eq=False)
+class _Decoded:
+    """The samples of one image as its reader returned them, with the header and pixel size."""
+
+    raw: np.ndarray
+    info: ImageInfo
+    pixel_size_nm: float
+    pixel_size_source: str
+
+
+def _decode(source: Any, pixel_size_nm: float | None, max_pixels: int, min_side_px: int) -> _Decoded:
+    """Header checks, the pixel size (override or metadata), then the reader's samples."""
     override = None if pixel_size_nm is None else validate_pixel_size_nm(pixel_size_nm)
     max_pixels = _validate_positive_int("max_pixels", max_pixels)
     min_side_px = _validate_positive_int("min_side_px", min_side_px)
@@ -164,31 +155,11 @@ def read_image(
             )
         assert hdr.reader is not None
         try:
-            raw = hdr.reader(st)
+            raw = np.asarray(hdr.reader(st))
         except (StereoTwinError, MemoryError):
             raise
         except Exception as e:
             if info.format in ("png", "jpeg"):
                 raise _map_pillow_error(info.format, e) from e
             raise _corrupt(info.format, e) from e
-    data = _to_gray_float32(raw)
-    if data.shape != (info.height, info.width):
-        raise CorruptImageError(
-            f"The {info.format.upper()} file decodes to {data.shape[1]} x {data.shape[0]} pixels "
-            f"but its header declares {info.width} x {info.height}."
-        )
-    finite = np.isfinite(data)
-    if not finite.all():
-        bad = int(data.size - np.count_nonzero(finite))
-        overflow = raw.dtype.kind == "f" and bool(np.isfinite(raw).all())
-        why = " because their values exceed the float32 range" if overflow else ""
-        raise NonFiniteImageError(
-            f"{bad:,} of {data.size:,} pixels are NaN or infinite{why}; "
-            "replace them with finite values before uploading."
-        )
-    lo, hi = float(data.min()), float(data.max())
-    if lo == hi:
-        raise ConstantImageError(
-            f"Every pixel has the same value ({lo:g}), so there is nothing to segment."
-        )
-    return TEMImage(data=data, pixel_size_nm=px, pixel_size_source=src, info=info)
+    return _Decoded(raw, info, px, src)

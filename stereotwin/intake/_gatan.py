@@ -100,4 +100,4 @@ def _probe_dm(st: _Stream, max_pixels: int, min_side_px: int, fmt: str) -> _Head
             arr = np.frombuffer(buf, dtype=dtype.newbyteorder(endian)).reshape(h, w)
         return arr
 
-    return _Header(ImageInfo(fmt, w, h, dtype_name, px), note, reader)
+    return _Header(ImageInfo(fmt, w, h, dtype_name, px, 3 if dtype.names else 1), note, reader)

@@ -46,7 +46,7 @@ def _probe_mrc(st: _Stream, max_pixels: int, min_side_px: int) -> _Header:
         dtype = "uint8" if dt.names else str(dt.newbyteorder("="))
     except Exception:
         pass
-    return _Header(ImageInfo("mrc", nx, ny, dtype, px), note, _read_mrc)
+    return _Header(ImageInfo("mrc", nx, ny, dtype, px, 3 if mode == 16 else 1), note, _read_mrc)
 
 
 def _mrc_interpreter(st: _Stream, header_only: bool) -> Any:

@@ -53,7 +53,8 @@ def _probe_png(st: _Stream, max_pixels: int, min_side_px: int) -> _Header:
         pos += 12 + length
     _reject_stack(frames)
     dtype = "uint16" if depth == 16 else "uint8"
-    info = ImageInfo("png", int(width), int(height), dtype, px_note[0])
+    samples = {0: 1, 2: 3, 3: 4, 4: 2, 6: 4}[colour]  # palette images expand to RGBA
+    info = ImageInfo("png", int(width), int(height), dtype, px_note[0], samples)
     return _Header(info, px_note[1], _read_pillow)
 
 
@@ -103,7 +104,7 @@ def _probe_jpeg(st: _Stream, max_pixels: int, min_side_px: int) -> _Header:
         )
     _pillow_frames(st, "jpeg")
     # JFIF/EXIF density is dots per inch for printing, never a TEM calibration.
-    info = ImageInfo("jpeg", int(width), int(height), "uint8", None)
+    info = ImageInfo("jpeg", int(width), int(height), "uint8", None, 1 if ncomp == 1 else 3)
     return _Header(info, "JPEG files carry no calibration", _read_pillow)
 
 
@@ -152,5 +153,22 @@ def _read_pillow(st: _Stream) -> np.ndarray:
                 img = img.convert("RGB")
             elif mode == "LA" or mode == "La":
                 img = img.getchannel(0)
-            data = np.asarray(img)
-    return data
+            return _pillow_array(img)
+
+
+def _pillow_array(img, strip_bytes: int = 4 << 20) -> np.ndarray:
+    """``np.asarray(img)`` without a second full-size copy.
+
+    ``np.asarray`` goes through ``img.tobytes()``, which joins a list of chunks: three
+    image-sized buffers at once (Pillow's, the chunks, the joined bytes). Copying row
+    strips into the array holds two (Pillow's and the array) plus one strip.
+    """
+    width, height = img.size
+    rows = max(1, strip_bytes // max(1, width * 4))
+    first = np.asarray(img.crop((0, 0, width, min(rows, height))))
+    out = np.empty((height,) + first.shape[1:], dtype=first.dtype)
+    out[: first.shape[0]] = first
+    for r0 in range(first.shape[0], height, rows):
+        r1 = min(r0 + rows, height)
+        out[r0:r1] = np.asarray(img.crop((0, r0, width, r1)))
+    return out

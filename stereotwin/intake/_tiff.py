@@ -70,7 +70,8 @@ def _probe_tiff(st: _Stream, max_pixels: int, min_side_px: int) -> _Header:
                             f"uncompressed pixels but its strips hold only {int(counts.sum()):,}."
                         )
             px, note = _tiff_pixel_size(tif, page)
-            info = ImageInfo("tiff", width, height, str(dtype), px)
+            samples = 3 if int(page.photometric) == 3 else int(page.samplesperpixel)  # palette: RGB
+            info = ImageInfo("tiff", width, height, str(dtype), px, samples)
     except StereoTwinError:
         tif.close()
         raise

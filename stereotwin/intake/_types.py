@@ -30,6 +30,11 @@ class ImageInfo:
         Pixel size the file's metadata gives, nm per pixel; ``None`` when the
         file has none, or one that is not a usable calibration (out of range,
         non-square, not a length unit).
+    samples_per_pixel : int
+        Samples the reader decodes per pixel before the grey conversion: 1 grey,
+        2 grey + alpha, 3 RGB, 4 RGBA (palette images count as the colour they
+        expand to). With ``width``, ``height`` and ``dtype`` it sizes a decode
+        before it runs (:func:`~stereotwin.intake.decode_cost_bytes`).
     """
 
     format: str
@@ -37,6 +42,7 @@ class ImageInfo:
     height: int
     dtype: str
     metadata_pixel_size_nm: float | None
+    samples_per_pixel: int = 1
 
 
 @dataclass(frozen=True, eq=False)

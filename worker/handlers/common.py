@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import io
 import time
 
@@ -12,13 +13,32 @@ from sqlalchemy import Connection
 import stereotwin
 from app import crud
 from app.storage import StoredFile, lookup, record
+from worker.errors import InputCorrupt, InputMissing
 
 
 def load_artefact_path(ctx, conn: Connection, owner_type: str, owner_id: str, name: str):
+    """Path and row of an input file, checked against the SHA-256 stored with it.
+
+    Raises
+    ------
+    worker.errors.InputMissing, worker.errors.InputCorrupt
+        Deterministic: the job is failed without retries.
+    """
     art = lookup(conn, owner_type=owner_type, owner_id=owner_id, name=name)
     if art is None:
-        raise RuntimeError(f"{owner_type} {owner_id} has no artefact {name!r}")
-    return ctx.services.store.path(art.relpath), art
+        raise InputMissing(f"{owner_type} {owner_id} has no stored file {name!r}")
+    path = ctx.services.store.path(art.relpath)
+    digest = hashlib.sha256()
+    try:
+        with open(path, "rb") as fh:
+            for chunk in iter(lambda: fh.read(1 << 20), b""):
+                digest.update(chunk)
+    except FileNotFoundError:
+        raise InputMissing(f"the stored file {name!r} of {owner_type} {owner_id} is missing from the store") from None
+    if digest.hexdigest() != art.sha256:
+        raise InputCorrupt(f"the stored file {name!r} of {owner_type} {owner_id} no longer matches its "
+                           "SHA-256 (damaged on disk)")
+    return path, art
 
 
 def npz_bytes(**arrays) -> bytes:

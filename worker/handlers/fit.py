@@ -7,7 +7,8 @@ several images are combined in the pixel unit of the first low-resolution image
 (READING item 1: one reference unit; :meth:`stereotwin.radial.RadialSet.concat`).
 
 The fit checkpoints to ``<data_dir>/checkpoints/<job_id>/checkpoint.pt``; a retry of the
-job (after a crash, an expired lease or a graceful release) resumes from it.
+job (after a crash, an expired lease or a graceful release) resumes from it. A checkpoint
+that cannot be used is set aside and the fit starts again (:mod:`worker.checkpoints`).
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from sqlalchemy import update
 from app import crud
 from app.schema import models
 from stereotwin.jsonable import to_jsonable
+from worker.checkpoints import set_aside, set_aside_warnings, unusable_reason
 from worker.handlers.common import (load_artefact_path, pipeline_callbacks, provenance, record_all,
                                     segmentation_input)
 from worker.runner import JobContext, JobOutcome
@@ -68,6 +70,35 @@ def highres_notes(conn, highres: dict[str, list[int]]) -> list[dict]:
     return notes
 
 
+def fit_resuming(ctx: JobContext, measured, masks, fit: dict, calibration: dict, notes: list[dict]):
+    """:func:`stereotwin.pipeline.fit_model` from the job's checkpoint when it can be used,
+    else (set aside) from step 0; the set-asides join the model's warnings."""
+    from stereotwin import pipeline
+    from stereotwin.hull import CheckpointMismatchError
+
+    path = ctx.checkpoint_path
+    reason = unusable_reason(path)
+    if reason is not None:
+        set_aside(path, reason)
+    for last_try in (False, True):
+        if path.exists():
+            previous = ctx.services.queue.get(ctx.job_id).progress
+            ctx.progress(previous, "resuming the fit from its checkpoint", force=True)
+        else:
+            ctx.progress(0.0, f"fitting the hull model on {len(measured)} particles", force=True)
+        try:
+            with pipeline_callbacks(ctx) as callbacks:
+                fitted = pipeline.fit_model(measured, masks, fit=fit, calibration=calibration, checkpoint_path=path,
+                                            input_warnings=notes, **callbacks)
+            break
+        except CheckpointMismatchError as exc:
+            if last_try or not path.exists():
+                raise
+            set_aside(path, f"the fit refused it: {exc}")
+    fitted.warnings += set_aside_warnings(ctx.job_dir)
+    return fitted
+
+
 def run(ctx: JobContext) -> JobOutcome:
     from stereotwin import pipeline
 
@@ -83,14 +114,7 @@ def run(ctx: JobContext) -> JobOutcome:
         inputs = [segmentation_input(conn, s) | {"particle_ids": lowres[s], "role": "lowres"} for s in lowres]
         inputs += [segmentation_input(conn, s) | {"role": "highres"} for s in highres]
     fit, calibration = pipeline.split_model_parameters(params)
-    if ctx.checkpoint_path.exists():
-        previous = ctx.services.queue.get(ctx.job_id).progress
-        ctx.progress(previous, "resuming the fit from its checkpoint", force=True)
-    else:
-        ctx.progress(0.0, f"fitting the hull model on {len(measured)} particles", force=True)
-    with pipeline_callbacks(ctx) as callbacks:
-        fitted = pipeline.fit_model(measured, masks, fit=fit, calibration=calibration,
-                                    checkpoint_path=ctx.checkpoint_path, input_warnings=notes, **callbacks)
+    fitted = fit_resuming(ctx, measured, masks, fit, calibration, notes)
     hull, packing = fitted.hull, fitted.packing
     model_path = ctx.scratch_dir / "hull_model.pt"
     hull.save(model_path)

@@ -1,7 +1,10 @@
 """The built-in ``noop`` job kind, for tests and the bench (never in the public API).
 
 Parameters: ``sleep_s`` (total time), ``progress_steps`` (progress writes spread over
-it), ``fail_attempts`` (raise on the first n attempts, to exercise retries). Each
+it), ``fail_attempts`` (raise on the first n attempts, to exercise retries), ``twins``
+and ``twin_sleep_s`` (that many stand-in twins of that duration built in the twin-set
+job's :class:`~worker.twinpool.TwinPool`, kept across attempts as real twins are: the
+process tests kill and stop it without fitting a model first). Each
 execution appends one line ``job_id attempt lease_token worker_id`` to
 ``<data_dir>/noop-runs/<pid>.log`` before it starts, an independent record of how
 often a job really ran (the exactly-once tests count these lines).
@@ -10,8 +13,37 @@ often a job really ran (the exactly-once tests count these lines).
 from __future__ import annotations
 
 import os
+import time
+from concurrent.futures import as_completed
+from pathlib import Path
 
 from worker.runner import JobContext, JobOutcome
+from worker.twinpool import TwinPartials, TwinPool
+
+
+def stand_in_twin(spec: dict) -> dict:
+    """A twin-shaped task (spec -> record, a GLB file in ``out_dir``) that only sleeps."""
+    time.sleep(spec["sleep_s"])
+    name = f"twin_{spec['index']:04d}.glb"
+    (Path(spec["out_dir"]) / name).write_bytes(f"stand-in twin {spec['index']}".encode())
+    return {"index": spec["index"], "seed": spec["twin_seed"], "glb": name, "pid": os.getpid()}
+
+
+def build_stand_in_twins(ctx: JobContext, count: int, sleep_s: float) -> tuple[list[dict], list[int]]:
+    """``count`` stand-in twins through the twin-set job's pool; (records by index, reused indices)."""
+    out_dir = ctx.scratch_dir / "twins"
+    out_dir.mkdir(parents=True, exist_ok=True)
+    pool = TwinPool(min(count, 2), ctx.should_stop, TwinPartials(ctx.job_dir / "twins"))
+    try:
+        futures = [pool.submit(stand_in_twin, {"index": i, "twin_seed": i, "out_dir": str(out_dir), "sleep_s": sleep_s})
+                   for i in range(count)]
+        records = []
+        for future in as_completed(futures):
+            records.append(future.result())
+            ctx.progress(len(records) / count, f"twin {len(records)}/{count}", force=True)
+    finally:
+        pool.shutdown()  # kills the processes instead when the job must stop
+    return sorted(records, key=lambda r: r["index"]), sorted(pool.restored)
 
 
 def run(ctx: JobContext) -> JobOutcome:
@@ -29,6 +61,9 @@ def run(ctx: JobContext) -> JobOutcome:
         os.close(fd)
     if ctx.lease.attempts <= fail_attempts:
         raise RuntimeError(f"noop: failing attempt {ctx.lease.attempts} on purpose (fail_attempts={fail_attempts})")
+    if twins := int(ctx.params.get("twins", 0)):
+        records, reused = build_stand_in_twins(ctx, twins, float(ctx.params.get("twin_sleep_s", 0.0)))
+        return JobOutcome(result={"attempt": ctx.lease.attempts, "twins": records, "reused_twins": reused})
     if steps:
         for i in range(steps):
             ctx.sleep(sleep_s / steps)

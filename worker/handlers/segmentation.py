@@ -1,7 +1,10 @@
 """``segmentation`` jobs: segment a stored image and describe its particles.
 
 Loads the image, calls :func:`stereotwin.pipeline.measure_lowres` or
-:func:`~stereotwin.pipeline.measure_highres` with the segmentation's parameters, and stores
+:func:`~stereotwin.pipeline.measure_highres` with the segmentation's parameters in a child
+process that a cancel, a stopping worker or the time limit kills at once
+(:func:`worker.child.run_in_child`: one call of the science, e.g. a Gaussian filter with
+a huge sigma, cannot poll a flag), and stores
 what it returns: ``radial.npz`` (every particle's radius function at the base resolution,
 rejected ones too, so that a person can include one later; the fit reads it),
 ``labels.npz``, ``overlay.png``, for a high-resolution image ``mask.npz`` (the main
@@ -16,30 +19,35 @@ from sqlalchemy import delete, update
 
 from app import crud
 from app.schema import particles, segmentations
-from worker.handlers.common import (load_artefact_path, npz_bytes, pipeline_callbacks, provenance,
-                                    record_all)
+from worker.child import run_in_child
+from worker.handlers.common import load_artefact_path, npz_bytes, provenance, record_all
 from worker.runner import JobContext, JobOutcome
 
 # The measurement takes this part of the job's progress (before: reading; after: saving).
 MEASURE_SHARE = (0.15, 0.95)
 
 
-def run(ctx: JobContext) -> JobOutcome:
+def measure_image(path: str, pixel_size_nm: float, max_pixels: int, kind: str, parameters: dict, *, progress):
+    """Read a stored image and measure it (runs in the job's killable child process)."""
     from stereotwin import intake, pipeline
 
+    tem = intake.read_image(path, pixel_size_nm=pixel_size_nm, max_pixels=max_pixels)
+    measure = pipeline.measure_lowres if kind == "lowres" else pipeline.measure_highres
+    return measure(tem.data, float(pixel_size_nm), progress=progress, **parameters)
+
+
+def run(ctx: JobContext) -> JobOutcome:
     seg_id = ctx.params["segmentation_id"]
     with ctx.services.db.read() as conn:
         seg = crud.get_segmentation(conn, seg_id)
         image = crud.get_image(conn, seg.image_id)
         path, _ = load_artefact_path(ctx, conn, "image", image.id, "original")
     ctx.progress(0.05, "reading the image", force=True)
-    tem = intake.read_image(str(path), pixel_size_nm=image.pixel_size_nm, max_pixels=ctx.settings.max_image_pixels)
     px = float(image.pixel_size_nm)
-    ctx.check()
     params = dict(seg.parameters or {})
-    measure = pipeline.measure_lowres if seg.kind == "lowres" else pipeline.measure_highres
-    with pipeline_callbacks(ctx, *MEASURE_SHARE) as callbacks:
-        result = measure(tem.data, px, **callbacks, **params)
+    lo, hi = MEASURE_SHARE
+    result = run_in_child(ctx, measure_image, str(path), px, ctx.settings.max_image_pixels, seg.kind, params,
+                          lo=lo, hi=hi, what="segmentation")
 
     files = []
     r_sphere_nm = gamma = None

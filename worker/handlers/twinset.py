@@ -2,13 +2,17 @@
 
 A scenario (``n_scale``, ``r_sphere_nm``, ``delta_nm``) replaces the calibrated packing
 parameters it names (:class:`stereotwin.twins.Scenario`); the rest stay as calibrated.
-The twins are built in a process pool of up to ``os.cpu_count()`` processes (spawned,
-they never import torch). The comparison histograms use the
-model's low-resolution particles (the same radius functions the fit saw).
+The twins are built in a :class:`worker.twinpool.TwinPool` of up to ``os.cpu_count()``
+processes (forked by the worker's fork server, they never import torch): a stop (cancel,
+SIGTERM, time limit) kills them at once, they die with a killed worker, and every
+finished twin is kept in the job folder so that a later attempt does not build it again.
+The comparison histograms use the model's low-resolution particles (the same radius
+functions the fit saw).
 """
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 from sqlalchemy import delete, update
@@ -20,6 +24,7 @@ from worker.handlers.common import (load_artefact_path, pipeline_callbacks, prov
                                     segmentation_input)
 from worker.handlers.fit import load_measured
 from worker.runner import JobContext, JobOutcome
+from worker.twinpool import TwinPartials, TwinPool
 
 
 def run(ctx: JobContext) -> JobOutcome:
@@ -36,10 +41,19 @@ def run(ctx: JobContext) -> JobOutcome:
         inputs = [{"model_id": model.id, "hull_model_sha256": model_art.sha256}]
         inputs += [segmentation_input(conn, s) | {"particle_ids": lowres[s], "role": "lowres"} for s in lowres]
     out_dir = ctx.scratch_dir / "twins"
-    with pipeline_callbacks(ctx, 0.0, 0.95) as callbacks:
-        result = pipeline.draw_twin_set(model_path, model.packing, count=int(ts.count), seed=int(ts.seed),
-                                        voxel_size_nm=float(ts.voxel_size_nm), measured=measured,
-                                        scenario=ts.scenario, out_dir=out_dir, model_name=model.id, **callbacks)
+    partials = TwinPartials(ctx.job_dir / "twins")
+    if kept := partials.indices():
+        ctx.progress(0.0, f"resuming: {len(kept)} of {ts.count} twins were built by an earlier attempt", force=True)
+    workers = max(1, min(int(ts.count), os.cpu_count() or 1))
+    pool = TwinPool(workers, ctx.should_stop, partials)
+    try:
+        with pipeline_callbacks(ctx, 0.0, 0.95) as callbacks:
+            result = pipeline.draw_twin_set(model_path, model.packing, count=int(ts.count), seed=int(ts.seed),
+                                            voxel_size_nm=float(ts.voxel_size_nm), measured=measured,
+                                            scenario=ts.scenario, out_dir=out_dir, model_name=model.id,
+                                            executor=pool, max_workers=workers, **callbacks)
+    finally:
+        pool.shutdown()  # kills the processes instead when the job must stop
     ctx.progress(0.96, "storing meshes and figures", force=True)
     records = [to_jsonable(r) for r in result.records]
     files = []
@@ -69,4 +83,5 @@ def run(ctx: JobContext) -> JobOutcome:
         ))
         record_all(conn, "twinset", ts_id, files)
 
-    return JobOutcome(result={"twinset_id": ts_id, "count": len(records)}, write=write)
+    return JobOutcome(result={"twinset_id": ts_id, "count": len(records), "reused_twins": sorted(pool.restored)},
+                      write=write)

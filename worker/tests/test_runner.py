@@ -12,6 +12,7 @@ from app.core.config import Settings
 from app.schema import artefacts, jobs
 from app.storage import record
 from stereotwin.errors import ParameterError
+from worker.errors import InputCorrupt, InputMissing
 from worker.runner import JobOutcome, Worker
 
 
@@ -162,3 +163,57 @@ def test_result_finished_during_shutdown_is_committed(settings):
     job_id = enqueue(w)
     assert w.run_one(w.services.queue.claim(w.worker_id)) == "succeeded"
     assert job(w, job_id).state == "succeeded" and len(artefact_rows(w)) == 1
+
+
+@pytest.mark.parametrize("raised, words", [
+    (MemoryError("Unable to allocate 1.61 TiB"), "out_of_memory: the job needs more memory"),
+    (InputMissing("the stored file 'radial.npz' of segmentation seg_1 is missing from the store"), "input_missing"),
+    (InputCorrupt("the stored file 'original' of image img_1 no longer matches its SHA-256"), "input_corrupt"),
+])
+def test_deterministic_errors_fail_at_once_and_keep_no_files(settings, raised, words):
+    def doomed(ctx):
+        ctx.store_bytes(b"partial result", ".bin")
+        ctx.checkpoint_path.write_bytes(b"checkpoint")
+        raise raised
+
+    w = make_worker(settings, doomed)
+    job_id = enqueue(w)
+    assert w.run_one(w.services.queue.claim(w.worker_id)) == "failed"
+    row = job(w, job_id)
+    assert row.state == "failed" and row.attempts == 1 and row.error.startswith(words)
+    assert "not retried" in row.message
+    assert files_in_store(w) == [] and not (settings.checkpoint_dir / job_id).exists()
+
+
+def test_time_limit_stops_the_job_and_fails_it_in_words(tmp_path):
+    settings = Settings(data_dir=tmp_path / "data", lease_seconds=2, heartbeat_seconds=0.2, poll_seconds=0.02,
+                        noop_time_limit_s=0.5)
+
+    def endless(ctx):
+        ctx.checkpoint_path.write_bytes(b"checkpoint")
+        ctx.sleep(60)
+
+    w = Worker(settings, handlers={"noop": endless}, worker_id="test-worker")
+    with w.services.db.write() as conn:
+        job_id = w.services.queue.enqueue(conn, "noop", {})
+    t0 = time.monotonic()
+    assert w.run_one(w.services.queue.claim(w.worker_id)) == "failed"
+    assert time.monotonic() - t0 < 2
+    row = job(w, job_id)
+    assert row.state == "failed" and row.attempts == 1
+    assert row.error.startswith("time_limit_exceeded: stopped after")
+    assert "noop jobs may run for at most 0.5 s (STEREOTWIN_NOOP_TIME_LIMIT_S)" in row.error
+    assert not (settings.checkpoint_dir / job_id).exists()
+
+
+def test_job_folder_stays_while_the_job_may_run_again(settings):
+    def crash(ctx):
+        ctx.checkpoint_path.write_bytes(b"checkpoint")
+        raise RuntimeError("the database went away")
+
+    w = make_worker(settings, crash)
+    job_id = enqueue(w)
+    assert w.run_one(w.services.queue.claim(w.worker_id)) == "error->queued"
+    assert (settings.checkpoint_dir / job_id / "checkpoint.pt").exists()  # the retry resumes from it
+    w.services.queue.cancel(job_id)
+    assert job(w, job_id).state == "cancelled"  # ended while queued: --remove-orphans takes it

@@ -2,16 +2,17 @@
 
 from __future__ import annotations
 
-from typing import Annotated
-
-from fastapi import APIRouter, File, Form, Query, UploadFile
+from fastapi import APIRouter, Request
 from fastapi.concurrency import run_in_threadpool
+from fastapi.exceptions import RequestValidationError
 from fastapi.responses import Response
+from pydantic import BaseModel, Field, ValidationError
 
 from app import crud
-from app.api.deps import ServicesDep, SessionDep
+from app.api.deps import DecodeBudgetDep, ServicesDep, SessionDep
 from app.api.files import artefact_response
-from app.api.uploads import receive_upload, thumbnail_png
+from app.api.params import Limit, Offset
+from app.api.uploads import ReceivedFile, ReceivedForm, receive_form, thumbnail_png
 from app.schema import images
 from app.schemas.common import Page
 from app.schemas.images import ImageKind, ImagePublic, ImageProbe
@@ -20,14 +21,41 @@ from app.storage import new_id, record, sanitize_display_name
 router = APIRouter(prefix="/images", tags=["images"])
 
 UPLOAD_PATHS = ("/api/v1/images", "/api/v1/images/probe")
+FILE_DESCRIPTION = "TIFF, MRC, DM3/DM4, PNG, ... (see stereotwin.intake)"
 
 
-def _read_image(path, pixel_size_nm, max_pixels):
-    from stereotwin import intake
+class ImageUploadFields(BaseModel):
+    """The form fields of POST /images beside the file."""
 
-    if pixel_size_nm is not None:
-        pixel_size_nm = intake.validate_pixel_size_nm(pixel_size_nm)
-    return intake.read_image(str(path), pixel_size_nm=pixel_size_nm, max_pixels=max_pixels)
+    kind: ImageKind = Field(description="lowres: a field of particles; highres: one particle")
+    pixel_size_nm: float | None = Field(None, description="Overrides the pixel size in the file's metadata")
+
+
+def _multipart_body(title: str, fields: type[BaseModel] | None = None) -> dict:
+    """``openapi_extra`` documenting a multipart body (the routes parse it themselves)."""
+    schema = fields.model_json_schema() if fields else {"properties": {}, "type": "object"}
+    schema["properties"] = {"file": {"type": "string", "format": "binary", "contentMediaType": "application/octet-stream",
+                                     "title": "File", "description": FILE_DESCRIPTION}, **schema["properties"]}
+    schema["required"] = ["file", *schema.get("required", [])]
+    schema["title"] = title
+    return {
+        "requestBody": {"required": True, "content": {"multipart/form-data": {"schema": schema}}},
+        "responses": {"422": {"description": "Validation Error", "content": {
+            "application/json": {"schema": {"$ref": "#/components/schemas/HTTPValidationError"}}}}},
+    }
+
+
+def _form_errors(form: ReceivedForm, fields: type[BaseModel] | None = None) -> tuple[BaseModel | None, list]:
+    """The validated fields and the errors FastAPI would give for this form (empty strings count as absent)."""
+    errors = [] if form.file is not None else [
+        {"type": "missing", "loc": ("body", "file"), "msg": "Field required", "input": None}]
+    if fields is None:
+        return None, errors
+    given = {k: v for k, v in form.fields.items() if k in fields.model_fields and v != ""}
+    try:
+        return fields.model_validate(given), errors
+    except ValidationError as exc:
+        return None, errors + [{**e, "loc": ("body", *e["loc"])} for e in exc.errors(include_url=False)]
 
 
 def _probe_image(path, max_pixels):
@@ -36,46 +64,73 @@ def _probe_image(path, max_pixels):
     return intake.probe_image(str(path), max_pixels=max_pixels)
 
 
-@router.post("/probe", response_model=ImageProbe, summary="Read an image's header without storing it")
-async def probe_image(services: ServicesDep, file: Annotated[UploadFile, File()]):
-    received = await receive_upload(file, services.store, services.settings.max_upload_bytes)
+def _scan_image(path, pixel_size_nm, max_pixels):
+    """Validate the whole image as the worker will read it; a thumbnail from its binned preview."""
+    from stereotwin import intake
+
+    scan = intake.scan_image(str(path), pixel_size_nm=pixel_size_nm, max_pixels=max_pixels)
+    return scan, thumbnail_png(scan.preview)
+
+
+@router.post("/probe", response_model=ImageProbe, summary="Read an image's header without storing it",
+             openapi_extra=_multipart_body("Body_probe_image_api_v1_images_probe_post"))
+async def probe_image(request: Request, services: ServicesDep):
+    form = await receive_form(request, services.store, max_file_bytes=services.settings.max_upload_bytes,
+                              durable=False)
     try:
-        info = await run_in_threadpool(_probe_image, received.path, services.settings.max_image_pixels)
+        _, errors = _form_errors(form)
+        if errors:
+            raise RequestValidationError(errors)
+        info = await run_in_threadpool(_probe_image, form.file.path, services.settings.max_image_pixels)
     finally:
-        received.discard()
+        await run_in_threadpool(form.discard)
     return {
         "format": info.format, "width": info.width, "height": info.height, "dtype": str(info.dtype),
-        "metadata_pixel_size_nm": info.metadata_pixel_size_nm, "size_bytes": received.size_bytes,
-        "sha256": received.sha256,
+        "metadata_pixel_size_nm": info.metadata_pixel_size_nm, "size_bytes": form.file.size_bytes,
+        "sha256": form.file.sha256,
     }
 
 
-@router.post("", status_code=201, response_model=ImagePublic, summary="Upload a TEM image")
-async def upload_image(
-    services: ServicesDep,
-    file: Annotated[UploadFile, File(description="TIFF, MRC, DM3/DM4, PNG, ... (see stereotwin.intake)")],
-    kind: Annotated[ImageKind, Form(description="lowres: a field of particles; highres: one particle")],
-    pixel_size_nm: Annotated[float | None, Form(description="Overrides the pixel size in the file's metadata")] = None,
-):
-    display_name = sanitize_display_name(file.filename)
-    received = await receive_upload(file, services.store, services.settings.max_upload_bytes)
-    try:
-        image = await run_in_threadpool(_read_image, received.path, pixel_size_nm, services.settings.max_image_pixels)
-        thumb = await run_in_threadpool(thumbnail_png, image.data)
-    except BaseException:
-        received.discard()
-        raise
-    image_id = new_id("img")
-    info = image.info
-    stored = services.store.put_file(received.path, suffix=crud.suffix_for_format(info.format), move=True)
-    stored_thumb = services.store.put_bytes(thumb, suffix=".png")
+@router.post("", status_code=201, response_model=ImagePublic, summary="Upload a TEM image",
+             openapi_extra=_multipart_body("Body_upload_image_api_v1_images_post", ImageUploadFields))
+async def upload_image(request: Request, services: ServicesDep, budget: DecodeBudgetDep):
+    """Stream the file to the store once, check it as the worker will read it, store it with a thumbnail.
 
-    def write():
+    The decode reserves its memory from the decode budget first (413 if it can never
+    fit, 503 with Retry-After while other decodes hold it; docs/service.md).
+    """
+    from stereotwin import intake
+
+    settings = services.settings
+    form = await receive_form(request, services.store, max_file_bytes=settings.max_upload_bytes)
+    try:
+        fields, errors = _form_errors(form, ImageUploadFields)
+        if errors:
+            raise RequestValidationError(errors)
+        info = await run_in_threadpool(_probe_image, form.file.path, settings.max_image_pixels)
+        async with budget.reserve(intake.decode_cost_bytes(info)):
+            scan, thumb = await run_in_threadpool(_scan_image, form.file.path, fields.pixel_size_nm,
+                                                  settings.max_image_pixels)
+        return await run_in_threadpool(_store_image, services, form.file, scan, thumb, fields.kind)
+    finally:
+        await run_in_threadpool(form.discard)  # a no-op once the file has moved into the store
+
+
+def _store_image(services, received: ReceivedFile, scan, thumb: bytes, kind: str) -> dict:
+    """Move the upload into the store, store the thumbnail and insert the rows; nothing is left on failure."""
+    image_id = new_id("img")
+    info = scan.info
+    display_name = sanitize_display_name(received.filename)
+    stored = services.store.adopt_file(received.path, sha256=received.sha256, size_bytes=received.size_bytes,
+                                       suffix=crud.suffix_for_format(info.format))
+    stored_thumb = None
+    try:
+        stored_thumb = services.store.put_bytes(thumb, suffix=".png")
         with services.db.write() as conn:
             conn.execute(images.insert().values(
                 id=image_id, kind=kind, display_name=display_name, format=str(info.format),
                 width=int(info.width), height=int(info.height), dtype=str(info.dtype),
-                pixel_size_nm=float(image.pixel_size_nm), pixel_size_source=str(image.pixel_size_source),
+                pixel_size_nm=float(scan.pixel_size_nm), pixel_size_source=str(scan.pixel_size_source),
                 metadata_pixel_size_nm=(None if info.metadata_pixel_size_nm is None else float(info.metadata_pixel_size_nm)),
                 sha256=stored.sha256, size_bytes=stored.size_bytes, created_at=crud.now(),
             ))
@@ -84,12 +139,10 @@ async def upload_image(
             record(conn, stored_thumb, owner_type="image", owner_id=image_id, name="thumbnail.png",
                    media_type="image/png")
             return crud.image_public(crud.get_image(conn, image_id))
-
-    try:
-        return await run_in_threadpool(write)
     except BaseException:
         services.store.delete(stored.relpath)
-        services.store.delete(stored_thumb.relpath)
+        if stored_thumb is not None:
+            services.store.delete(stored_thumb.relpath)
         raise
 
 
@@ -97,8 +150,8 @@ async def upload_image(
 def list_images(
     conn: SessionDep,
     kind: ImageKind | None = None,
-    limit: Annotated[int, Query(ge=1, le=1000)] = 100,
-    offset: Annotated[int, Query(ge=0)] = 0,
+    limit: Limit = 100,
+    offset: Offset = 0,
 ):
     rows, count = crud.list_rows(conn, images, limit=limit, offset=offset,
                                  where=None if kind is None else images.c.kind == kind)

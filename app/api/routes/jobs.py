@@ -1,4 +1,8 @@
-"""Jobs: state and progress, cancellation, retry, and progress as server-sent events."""
+"""Jobs: state and progress, cancellation, retry, and progress as server-sent events.
+
+Every database read runs in the thread pool (plain ``def`` routes, ``run_in_threadpool``
+in the event stream), so a stalled database never stalls the event loop (``/healthz``).
+"""
 
 from __future__ import annotations
 
@@ -13,9 +17,12 @@ from fastapi.responses import JSONResponse, StreamingResponse
 from pydantic import BaseModel, ConfigDict, Field
 
 from app.api.deps import ServicesDep
-from app.problems import Problem
+from app.api.params import EventSeq, Limit, Offset, parse_event_id
+from app.core.db import DatabaseFault
+from app.crud import job_public
+from app.problems import Problem, redact_paths
 from app.queue import TERMINAL_STATES, JobNotFound, JobState, JobStateConflict
-from app.schemas.common import JobPublic, Page, job_public_dict
+from app.schemas.common import JobPublic, Page
 
 router = APIRouter(prefix="/jobs", tags=["jobs"])
 
@@ -35,22 +42,23 @@ def _get_or_404(services, job_id: str):
 def list_jobs(
     services: ServicesDep,
     state: JobState | None = None,
-    kind: str | None = None,
-    limit: Annotated[int, Query(ge=1, le=1000)] = 100,
-    offset: Annotated[int, Query(ge=0)] = 0,
+    kind: Annotated[str | None, Query(max_length=64)] = None,
+    limit: Limit = 100,
+    offset: Offset = 0,
 ):
     rows, count = services.queue.list(state=None if state is None else state.value, kind=kind, limit=limit, offset=offset)
-    return {"data": [job_public_dict(r) for r in rows], "count": count}
+    return {"data": [job_public(r) for r in rows], "count": count}
 
 
 @router.get("/{job_id}", response_model=JobPublic)
-async def get_job(services: ServicesDep, job_id: str):
+def get_job(services: ServicesDep, job_id: str):
     # The hot polling route: one primary-key read (well under a millisecond on SQLite in
-    # WAL mode, never blocked by writers) done inline, and the dict sent as is.
+    # WAL mode, never blocked by writers), in the thread pool because a locked or slow
+    # database can still hold it for the busy timeout; the dict is sent as is.
     row = services.queue.get_fast(job_id)
     if row is None:
         raise Problem(404, "not_found", f"no job with id {job_id!r}")
-    return JSONResponse(job_public_dict(row))
+    return JSONResponse(job_public(row))
 
 
 def _transition(services, job_id: str, change, conflict_code: str) -> dict:
@@ -62,7 +70,7 @@ def _transition(services, job_id: str, change, conflict_code: str) -> dict:
         raise Problem(404, "not_found", str(exc)) from None
     except JobStateConflict as exc:
         raise Problem(409, conflict_code, str(exc)) from None
-    return job_public_dict(_get_or_404(services, job_id))
+    return job_public(_get_or_404(services, job_id))
 
 
 @router.post("/{job_id}/cancel", response_model=JobPublic, summary="Cancel (queued: at once; running: within a heartbeat)")
@@ -76,6 +84,7 @@ def retry_job(services: ServicesDep, job_id: str):
 
 
 def _sse(event: str, data: dict, event_id: int | None = None) -> str:
+    """One server-sent event (``data`` as compact JSON)."""
     head = f"id: {event_id}\n" if event_id is not None else ""
     return f"{head}event: {event}\ndata: {json.dumps(data, separators=(',', ':'))}\n\n"
 
@@ -86,7 +95,9 @@ def _sse(event: str, data: dict, event_id: int | None = None) -> str:
     description=(
         "A `text/event-stream`: `progress` events (id = sequence number; data: seq, fraction, message) "
         "after `Last-Event-ID` (header) or `after` (query), then one `state` event with the job once it "
-        "has ended, then the stream closes."
+        "has ended, then the stream closes. A database fault during the stream ends it with one `error` "
+        "event (data: code, detail, retry_after_s) and a `retry:` hint; the client reconnects with "
+        "`Last-Event-ID` and misses nothing."
     ),
     response_class=StreamingResponse,
 )
@@ -94,16 +105,17 @@ async def job_events(
     request: Request,
     services: ServicesDep,
     job_id: str,
-    last_event_id: Annotated[str | None, Header(alias="Last-Event-ID")] = None,
-    after: Annotated[int | None, Query(ge=0)] = None,
+    last_event_id: Annotated[str | None, Header(alias="Last-Event-ID", max_length=64)] = None,
+    after: EventSeq | None = None,
 ):
-    await run_in_threadpool(_get_or_404, services, job_id)
     start = after or 0
     if last_event_id is not None:
-        try:
-            start = max(start, int(last_event_id))
-        except ValueError:
-            raise Problem(422, "bad_last_event_id", "Last-Event-ID must be the integer id of a progress event") from None
+        seq = parse_event_id(last_event_id)
+        if seq is None:
+            raise Problem(422, "bad_last_event_id",
+                          "Last-Event-ID must be the integer id (0..2**63-1) of a progress event")
+        start = max(start, seq)
+    await run_in_threadpool(_get_or_404, services, job_id)
     queue = services.queue
 
     async def stream():
@@ -113,15 +125,24 @@ async def job_events(
         while True:
             # State first, events second: every event committed before the terminal
             # state is read below, so none is lost when the stream ends.
-            job = await run_in_threadpool(queue.get, job_id)
-            rows = await run_in_threadpool(queue.events, job_id, seq)
+            try:
+                job = await run_in_threadpool(queue.get, job_id)
+                rows = await run_in_threadpool(queue.events, job_id, seq)
+            except DatabaseFault as fault:
+                # The status line is sent; end the stream with the fault and let the
+                # client reconnect (Last-Event-ID = the last seq it got) after the hint.
+                retry_ms = 1000 * (fault.retry_after_s or 5)
+                yield f"retry: {retry_ms}\n" + _sse("error", {
+                    "code": f"database_{fault.kind}", "detail": str(fault), "retry_after_s": fault.retry_after_s})
+                return
             for r in rows:
                 seq = r.seq
-                yield _sse("progress", {"seq": r.seq, "fraction": r.fraction, "message": r.message}, r.seq)
+                progress = {"seq": r.seq, "fraction": r.fraction, "message": redact_paths(r.message)}
+                yield _sse("progress", progress, r.seq)
                 last_sent = time.monotonic()
             if job is None or job.state in TERMINAL_STATES:
                 if job is not None:
-                    yield _sse("state", job_public_dict(job))
+                    yield _sse("state", job_public(job))
                 return
             if await request.is_disconnected():
                 return

@@ -2,18 +2,18 @@
 
 from __future__ import annotations
 
-from typing import Annotated
-
-from fastapi import APIRouter, Query, Response
+from fastapi import APIRouter, Response
+from fastapi.exceptions import RequestValidationError
+from pydantic import ValidationError
 
 from app import crud
 from app.api.deps import ServicesDep, SessionDep
 from app.api.files import artefact_response
-from app.problems import Problem
+from app.api.params import Limit, Offset
 from app.schema import segmentations
 from app.schemas.common import Page
-from app.schemas.segmentations import (SegmentationCreate, SegmentationDefaults, SegmentationOverride,
-                                       SegmentationPublic)
+from app.schemas.segmentations import (SEGMENTATION_PARAMETERS, ImageSize, SegmentationCreate,
+                                       SegmentationDefaults, SegmentationOverride, SegmentationPublic)
 from app.storage import new_id
 from stereotwin.config import segmentation_defaults
 
@@ -22,9 +22,22 @@ router = APIRouter(prefix="/segmentations", tags=["segmentations"])
 SEGMENTATION_JOB = "segmentation"
 
 
-def allowed_parameters(kind: str) -> set[str]:
-    """Keyword parameters the segmenter of ``kind`` accepts (from its signature)."""
-    return set(segmentation_defaults(kind))
+def validated_parameters(image, parameters: dict) -> dict:
+    """The request's segmenter parameters checked against the image's kind and size.
+
+    Returns the parameters as given, JSON-ready: a segmentation records what was asked and
+    the worker passes the segmenter only that (the rest are its defaults). Raises a
+    ``RequestValidationError`` (422 problem+json, ``errors`` at ``parameters.<name>``).
+    """
+    model = SEGMENTATION_PARAMETERS[image.kind]
+    size = ImageSize(width=int(image.width), height=int(image.height), pixel_size_nm=float(image.pixel_size_nm))
+    try:
+        checked = model.model_validate(parameters, context={"image": size})
+    except ValidationError as exc:
+        raise RequestValidationError(
+            [dict(e, loc=("body", "parameters", *e["loc"])) for e in exc.errors(include_url=False, include_input=False)]
+        ) from None
+    return checked.model_dump(mode="json", exclude_unset=True)
 
 
 def _public(conn, row, **kw) -> dict:
@@ -43,18 +56,13 @@ def get_defaults():
 def create_segmentation(services: ServicesDep, body: SegmentationCreate, response: Response):
     with services.db.read() as conn:
         image = crud.require_image(conn, body.image_id)
-    allowed = allowed_parameters(image.kind)
-    unknown = sorted(set(body.parameters) - allowed)
-    if unknown:
-        raise Problem(422, "unknown_parameter",
-                      f"parameters {unknown} are not accepted for a {image.kind} segmentation; "
-                      f"allowed: {sorted(allowed) or 'none'}")
+    parameters = validated_parameters(image, body.parameters)
     seg_id = new_id("seg")
     with services.db.write() as conn:
         job_id = services.queue.enqueue(conn, SEGMENTATION_JOB, {"segmentation_id": seg_id},
                                         resource_type="segmentation", resource_id=seg_id)
         conn.execute(segmentations.insert().values(
-            id=seg_id, image_id=image.id, kind=image.kind, parameters=body.parameters, job_id=job_id,
+            id=seg_id, image_id=image.id, kind=image.kind, parameters=parameters, job_id=job_id,
             created_at=crud.now(),
         ))
         out = _public(conn, crud.get_segmentation(conn, seg_id))
@@ -66,8 +74,8 @@ def create_segmentation(services: ServicesDep, body: SegmentationCreate, respons
 def list_segmentations(
     conn: SessionDep,
     image_id: str | None = None,
-    limit: Annotated[int, Query(ge=1, le=1000)] = 100,
-    offset: Annotated[int, Query(ge=0)] = 0,
+    limit: Limit = 100,
+    offset: Offset = 0,
 ):
     where = None if image_id is None else segmentations.c.image_id == image_id
     rows, count = crud.list_rows(conn, segmentations, limit=limit, offset=offset, where=where)
