@@ -11,7 +11,6 @@ child that real segmentations use.
 from __future__ import annotations
 
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -91,10 +90,26 @@ def wait_progress(client, job_id: str, fraction: float, timeout: float = 60) -> 
     raise AssertionError(f"job {job_id} did not reach progress {fraction}: {job}")
 
 
-def test_kill_9_during_a_twin_set_takes_its_pool_children_along(svc):
+def job_folder_removed(svc, job_id: str, timeout: float = 5) -> bool:
+    """The job's checkpoint folder is gone (the worker removes it just after the job's end)."""
+    folder = svc.data_dir / "checkpoints" / job_id
+    deadline = time.monotonic() + timeout
+    while folder.exists() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    return not folder.exists()
+
+
+def noop_runs(svc, job_id: str) -> list[int]:
+    """The attempts that really started ``job_id``, from the noop kind's own run log."""
+    logs = (svc.data_dir / "noop-runs").glob("*.log")
+    lines = [line.split() for log in logs for line in log.read_text().splitlines()]
+    return sorted(int(fields[1]) for fields in lines if fields[0] == job_id)
+
+
+def test_kill_9_during_a_twin_set_takes_its_pool_children_along_and_loses_nothing(svc):
     with svc.client() as client:
         worker = svc.start_worker()
-        job_id = enqueue_noop(svc, twins=4, twin_sleep_s=30.0)
+        job_id = enqueue_noop(svc, twins=4, twin_sleep_s=3.0)
         wait_job(client, job_id, states=("running",), timeout=60)
         deadline = time.monotonic() + 60
         while len(descendants(worker.pid)) < 3 and time.monotonic() < deadline:
@@ -108,7 +123,16 @@ def test_kill_9_during_a_twin_set_takes_its_pool_children_along(svc):
         while alive(children) and time.monotonic() < deadline:
             time.sleep(0.05)
         assert alive(children) == set(), "children outlived their worker"
-        client.post(f"/api/v1/jobs/{job_id}/cancel")
+
+        successor = svc.start_worker()  # claims the job once the dead worker's lease runs out
+        job = wait_job(client, job_id, timeout=60)
+        assert job["state"] == "succeeded" and job["attempts"] == 2, job
+        records = job["result"]["twins"]
+        assert [r["index"] for r in records] == list(range(4))  # every twin, none lost to the kill ...
+        assert all(r["pid"] not in children for r in records if r["index"] not in job["result"]["reused_twins"])
+        assert noop_runs(svc, job_id) == [1, 2]  # ... and the job ran exactly twice
+        assert job_folder_removed(svc, job_id)
+        assert svc.stop_worker(successor, signal.SIGTERM, timeout=20) == 0
 
 
 def test_sigterm_during_a_twin_set_releases_at_once_and_keeps_finished_twins(svc):
@@ -134,7 +158,7 @@ def test_sigterm_during_a_twin_set_releases_at_once_and_keeps_finished_twins(svc
         records = job["result"]["twins"]
         assert [r["index"] for r in records] == list(range(6))
         assert all(records[i] == first[i] for i in kept)  # ... the first attempt's twins, same processes
-        assert not (svc.data_dir / "checkpoints" / job_id).exists()  # the job ended: its folder is gone
+        assert job_folder_removed(svc, job_id)  # the job ended: its folder is gone
 
 
 def test_cancel_reaches_a_segmentation_inside_its_long_step(svc):

@@ -36,7 +36,7 @@ class Services:
         """
         for d in (settings.data_dir, settings.artefact_dir, settings.checkpoint_dir, settings.tmp_dir):
             d.mkdir(parents=True, exist_ok=True)
-        db = Database(settings.resolved_database_url)
+        db = Database(settings.resolved_database_url, busy_timeout_ms=settings.sqlite_busy_timeout_ms)
         fault = None
         if run_migrations:
             try:
@@ -62,7 +62,7 @@ def readiness_checks(settings: Settings, db: Database) -> dict[str, str]:
     """The readiness of a process that serves or runs jobs: check name -> "ok" or the fault.
 
     ``database``: reachable and readable; ``schema``: at :data:`app.schema.SCHEMA_VERSION`;
-    ``data_dir``: the temporary and artefact folders take a write and their filesystems
+    ``data_dir``: the temporary, artefact and checkpoint folders take a write and their filesystems
     have ``settings.min_free_disk_bytes`` free. Used by ``GET /readyz`` and meant for
     ``python -m worker --check``; it reports, it never raises.
     """
@@ -79,7 +79,8 @@ def readiness_checks(settings: Settings, db: Database) -> dict[str, str]:
     except Exception as exc:  # readiness reports, it does not raise
         checks["database"] = f"unreachable: {type(exc).__name__}"
         checks["schema"] = "unknown"
-    problems = storage_problems({"tmp": settings.tmp_dir, "artefacts": settings.artefact_dir},
+    problems = storage_problems({"tmp": settings.tmp_dir, "artefacts": settings.artefact_dir,
+                                 "checkpoints": settings.checkpoint_dir},
                                 settings.min_free_disk_bytes)
     checks["data_dir"] = "; ".join(problems) if problems else "ok"
     return checks

@@ -136,9 +136,16 @@ def _check(name: str, value: float, *, allow_zero: bool = False) -> float:
     return value
 
 
+def _voxels_across(length_nm: float, voxel_size_nm: float) -> float:
+    ratio = length_nm / voxel_size_nm
+    if not math.isfinite(ratio):  # a subnormal voxel size: no grid could be allocated
+        raise ValueError(f"{length_nm!r} nm in voxels of {voxel_size_nm!r} nm is not a finite count")
+    return ratio
+
+
 def _cube(side_nm: float, voxel_size_nm: float, pad_vox: int) -> int:
     """Voxels of a cubic grid of ``side_nm`` plus ``pad_vox`` voxels on every side."""
-    n = math.ceil(side_nm / voxel_size_nm) + 1 + 2 * pad_vox
+    n = math.ceil(_voxels_across(side_nm, voxel_size_nm)) + 1 + 2 * pad_vox
     return n**3
 
 
@@ -146,7 +153,7 @@ def _closing_pad_vox(delta_nm: float, voxel_size_nm: float) -> int:
     """Voxels around the packing's bounding box on the closing grid: the packing grid's
     margin (1) and the closing's padding ``ceil(delta / v) + 1``. The balls stay within
     the packing domain (measured: within a voxel of it)."""
-    return 1 + math.ceil(delta_nm / voxel_size_nm) + 1
+    return 1 + math.ceil(_voxels_across(delta_nm, voxel_size_nm)) + 1
 
 
 def _voxelize_bytes(voxels: int) -> float:

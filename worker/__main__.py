@@ -78,7 +78,7 @@ def check(settings) -> int:
     from app.core.db import Database
     from app.services import readiness_checks
 
-    db = Database(settings.resolved_database_url)
+    db = Database(settings.resolved_database_url, busy_timeout_ms=settings.sqlite_busy_timeout_ms)
     try:
         checks = readiness_checks(settings, db)
     finally:

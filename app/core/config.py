@@ -49,6 +49,9 @@ class Settings(BaseSettings):
     max_image_pixels: int = Field(
         8192 * 8192, gt=0, description="Largest accepted width x height of an image (intake default)."
     )
+    sqlite_busy_timeout_ms: int = Field(
+        10_000, ge=0, description="How long SQLite waits on a lock before the request is a 503 database_busy."
+    )
     min_free_disk_bytes: int = Field(
         1 << 30, ge=0, description="Readiness fails when the data directory's filesystem has less free space."
     )
@@ -97,6 +100,12 @@ class Settings(BaseSettings):
     host: str = "127.0.0.1"
     port: int = Field(8000, ge=1, le=65535)
     log_level: str = "info"
+
+    @field_validator("data_dir")
+    @classmethod
+    def _absolute(cls, path: Path) -> Path:
+        # absolute, so every server path in a message is one that redact_paths recognises
+        return path.expanduser().absolute()
 
     @field_validator("api_token")
     @classmethod

@@ -30,6 +30,7 @@ from sqlalchemy import JSON, Boolean, Connection, Engine, Select, create_engine,
 from sqlalchemy import exc as sa_exc
 
 SQLITE_BUSY_TIMEOUT_MS = 10_000
+"""Default wait on a SQLite lock (``Settings.sqlite_busy_timeout_ms``); past it a fault ``busy``."""
 
 MAX_SQL_INT = 2**63 - 1
 """Largest integer SQLite and PostgreSQL store (signed 64 bits, ``BIGINT``)."""
@@ -130,11 +131,11 @@ def faults_as_database_fault() -> Iterator[None]:
         raise fault from exc
 
 
-def make_engine(url: str, *, echo: bool = False) -> Engine:
-    """Create an engine with the per-connection settings of its dialect."""
+def make_engine(url: str, *, echo: bool = False, busy_timeout_ms: int = SQLITE_BUSY_TIMEOUT_MS) -> Engine:
+    """Create an engine with the per-connection settings of its dialect (``busy_timeout_ms``: SQLite only)."""
     if url.startswith("sqlite"):
         is_memory = url in ("sqlite://", "sqlite:///:memory:")
-        kwargs: dict = {"connect_args": {"check_same_thread": False, "timeout": SQLITE_BUSY_TIMEOUT_MS / 1000}}
+        kwargs: dict = {"connect_args": {"check_same_thread": False, "timeout": busy_timeout_ms / 1000}}
         if not is_memory:
             # Pool sized for the API's thread pool; SQLite connections are cheap.
             kwargs.update(pool_size=20, max_overflow=40, pool_timeout=30)
@@ -145,7 +146,7 @@ def make_engine(url: str, *, echo: bool = False) -> Engine:
             dbapi_connection.isolation_level = None  # we emit BEGIN ourselves
             cur = dbapi_connection.cursor()
             cur.execute("PRAGMA journal_mode=WAL")
-            cur.execute(f"PRAGMA busy_timeout={SQLITE_BUSY_TIMEOUT_MS}")
+            cur.execute(f"PRAGMA busy_timeout={int(busy_timeout_ms)}")
             cur.execute("PRAGMA foreign_keys=ON")
             cur.execute("PRAGMA synchronous=NORMAL")
             cur.close()
@@ -168,11 +169,13 @@ class Database:
     ----------
     url : str
         SQLAlchemy database URL.
+    busy_timeout_ms : int
+        SQLite only: how long a statement waits on another connection's lock, ms.
     """
 
-    def __init__(self, url: str, *, echo: bool = False) -> None:
+    def __init__(self, url: str, *, echo: bool = False, busy_timeout_ms: int = SQLITE_BUSY_TIMEOUT_MS) -> None:
         self.url = url
-        self.engine = make_engine(url, echo=echo)
+        self.engine = make_engine(url, echo=echo, busy_timeout_ms=busy_timeout_ms)
         self.dialect = self.engine.dialect.name
         self._write_engine = self.engine.execution_options(stereotwin_write=True)
         self._fast_statements: dict[str, tuple] = {}

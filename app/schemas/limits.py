@@ -9,6 +9,9 @@ MAX_KAPPA = 1024
 MAX_SEED = 2**63 - 1
 MAX_CALIBRATION_HULLS = 10_000
 MAX_VOXEL_SIZE_NM = 100.0
+#: Smallest voxel and sphere radius, nm (1 pm, far below any pixel): a subnormal length such
+#: as 5e-324 nm would overflow the budget's voxel and sphere counts instead of exceeding them.
+MIN_LENGTH_NM = 1e-3
 MAX_TWIN_COUNT = 10_000
 MAX_SCENARIO_NAME_LENGTH = 100
 

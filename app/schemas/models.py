@@ -25,7 +25,8 @@ class ModelParameters(BaseModel):
     n_calibration_hulls: int = Field(CALIBRATION_DEFAULTS["n_hulls"], ge=1, le=limits.MAX_CALIBRATION_HULLS,
                                      description="Most hulls per bisection step of the delta calibration; hulls are added "
                                                  "until the step is decided (the model records how many).")
-    voxel_size_nm: float = Field(CALIBRATION_DEFAULTS["voxel_size_nm"], gt=0, le=limits.MAX_VOXEL_SIZE_NM,
+    voxel_size_nm: float = Field(CALIBRATION_DEFAULTS["voxel_size_nm"], ge=limits.MIN_LENGTH_NM,
+                                 le=limits.MAX_VOXEL_SIZE_NM,
                                  description="Voxel size of the packing calibration.")
     checkpoint_every: int | None = Field(FIT_DEFAULTS["checkpoint_every"], ge=1,
                                          description="Steps between checkpoints.")

@@ -158,6 +158,17 @@ class LowResSegmentationParameters(_SegmenterParameters):
     connectivity: Literal[SEGMENTER_CONNECTIVITIES] = _LR["connectivity"]
     fill_holes: bool = _LR["fill_holes"]
 
+    @field_validator("edge_psf_nm")
+    @classmethod
+    def _psf_within_edge_reach(cls, v, info: ValidationInfo):
+        # the rim model's Gaussian kernel spans 4 sigma: bounded like the edge offsets
+        image = _image(info)
+        if image is not None and 4 * v / image.pixel_size_nm > limits.MAX_EDGE_DISTANCE_PX:
+            raise ValueError(f"must be <= {limits.MAX_EDGE_DISTANCE_PX * image.pixel_size_nm / 4:.6g} nm "
+                             f"(a 4-sigma reach within {limits.MAX_EDGE_DISTANCE_PX:g} px of "
+                             f"{image.pixel_size_nm:g} nm)")
+        return v
+
     @field_validator("edge_band_px", mode="before")
     @classmethod
     def _pair(cls, v):

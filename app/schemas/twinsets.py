@@ -40,7 +40,7 @@ class Scenario(BaseModel):
 
     name: str = Field("scenario", min_length=1, max_length=limits.MAX_SCENARIO_NAME_LENGTH)
     n_scale: float | None = Field(None, gt=0, le=SCENARIO_MAX_N_SCALE, description="Factor on the number of spheres.")
-    r_sphere_nm: float | None = Field(None, gt=0, le=SCENARIO_MAX_LENGTH_NM)
+    r_sphere_nm: float | None = Field(None, ge=limits.MIN_LENGTH_NM, le=SCENARIO_MAX_LENGTH_NM)
     delta_nm: float | None = Field(None, ge=0, le=SCENARIO_MAX_LENGTH_NM)
 
 
@@ -49,7 +49,8 @@ class TwinSetCreate(BaseModel):
 
     count: int = Field(TWIN_SET_DEFAULTS["count"], ge=1, le=limits.MAX_TWIN_COUNT)
     seed: int = Field(TWIN_SET_DEFAULTS["seed"], ge=0, le=limits.MAX_SEED)
-    voxel_size_nm: float = Field(TWIN_SET_DEFAULTS["voxel_size_nm"], gt=0, le=limits.MAX_VOXEL_SIZE_NM)
+    voxel_size_nm: float = Field(TWIN_SET_DEFAULTS["voxel_size_nm"], ge=limits.MIN_LENGTH_NM,
+                                 le=limits.MAX_VOXEL_SIZE_NM)
     scenario: Scenario | None = None
 
 

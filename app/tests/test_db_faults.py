@@ -14,7 +14,6 @@ import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy import exc as sa_exc
 
-import app.core.db as dbmod
 from app.core.config import Settings
 from app.core.db import Database, DatabaseFault, classify_fault
 from app.main import create_app
@@ -32,9 +31,8 @@ def problem(r, status: int, code: str) -> dict:
 
 
 @pytest.fixture
-def client(tmp_path, monkeypatch):
-    monkeypatch.setattr(dbmod, "SQLITE_BUSY_TIMEOUT_MS", BUSY_TIMEOUT_MS)
-    settings = Settings(data_dir=tmp_path / "data", enable_test_jobs=True)
+def client(tmp_path):
+    settings = Settings(data_dir=tmp_path / "data", enable_test_jobs=True, sqlite_busy_timeout_ms=BUSY_TIMEOUT_MS)
     with TestClient(create_app(settings), raise_server_exceptions=False) as c:
         yield c
 

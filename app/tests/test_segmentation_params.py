@@ -76,6 +76,8 @@ BAD_FOR_THIS_IMAGE = [
     ("img_lr", '{"edge_band_px": [4, -1]}', "edge_band_px"),
     ("img_lr", '{"edge_max_offset_px": 1000}', "edge_max_offset_px"),
     ("img_lr", '{"neighbour_gap_px": 500}', "neighbour_gap_px"),
+    ("img_lr", '{"edge_psf_nm": 1e9}', "edge_psf_nm"),  # a kernel of 1.5e12 taps
+    ("img_lr", '{"edge_psf_nm": 6.0}', "edge_psf_nm"),  # reach 24 nm = 35 px > 32 px
     ("img_hr", '{"edge": "thickness"}', "edge"),
     ("img_hr", '{"star_rays": 256}', "star_rays"),  # a low-resolution option
 ]

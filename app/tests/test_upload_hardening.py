@@ -270,6 +270,37 @@ def test_scan_image_agrees_with_read_image(case, monkeypatch):
     np.testing.assert_allclose(scan.preview, ref, rtol=1e-6)
 
 
+@pytest.mark.parametrize("samples", [1, 3], ids=["grey 16-bit", "rgb 8-bit"])
+def test_scan_image_peak_memory_is_bounded_by_decode_cost(samples):
+    """The traced peak of a 2000 x 2000 scan: within the budget and far from a float copy.
+
+    tracemalloc sees numpy's buffers (the decoded samples, the row blocks, the preview),
+    not Pillow's own C buffer, which :func:`decode_cost_bytes` also counts. The old path
+    held the samples, a float32 image and a float64 copy of it (> 3 x the samples here).
+    """
+    import tracemalloc
+
+    rng = np.random.default_rng(1)
+    if samples == 1:
+        data = _png(rng.integers(0, 60000, (2000, 2000), dtype=np.uint16))
+    else:
+        data = _png(rng.integers(0, 255, (2000, 2000, 3), dtype=np.uint8))
+    info = intake.probe_image(data)
+    assert (info.dtype, info.samples_per_pixel) == ("uint16" if samples == 1 else "uint8", samples)
+    sample_bytes = 2000 * 2000 * samples * np.dtype(info.dtype).itemsize
+    float32_image_bytes = 2000 * 2000 * 4
+    tracemalloc.start()
+    try:
+        scan = intake.scan_image(data, pixel_size_nm=1.0, preview_side_px=250)
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert scan.preview.shape == (250, 250)
+    assert peak <= intake.decode_cost_bytes(info)
+    assert peak < 3 * sample_bytes
+    assert peak < sample_bytes + float32_image_bytes  # read_image's floor: never a whole float32 image
+
+
 # ---- row 16: one write, off the loop; row 3: a thumbnail from the preview --------
 
 

@@ -105,3 +105,8 @@ def test_estimates_refuse_meaningless_inputs(bad):
     args = dict(extent_nm=30.0, voxel_size_nm=0.102, r_sphere_nm=1.6, delta_nm=1.0) | bad
     with pytest.raises(ValueError):
         budget.twin_estimate(args.pop("extent_nm"), args.pop("voxel_size_nm"), **args)
+
+
+def test_subnormal_voxel_sizes_are_refused_not_overflowed():
+    with pytest.raises(ValueError, match="finite count"):
+        budget.twin_estimate(30.0, 5e-324, r_sphere_nm=1.6, delta_nm=1.0)

@@ -3,7 +3,7 @@
 A scenario (``n_scale``, ``r_sphere_nm``, ``delta_nm``) replaces the calibrated packing
 parameters it names (:class:`stereotwin.twins.Scenario`); the rest stay as calibrated.
 The twins are built in a :class:`worker.twinpool.TwinPool` of up to ``os.cpu_count()``
-processes (forked by the worker's fork server, they never import torch): a stop (cancel,
+processes, fewer where the job's memory budget holds fewer twins at once (forked by the worker's fork server, they never import torch): a stop (cancel,
 SIGTERM, time limit) kills them at once, they die with a killed worker, and every
 finished twin is kept in the job folder so that a later attempt does not build it again.
 The comparison histograms use the model's low-resolution particles (the same radius
@@ -27,6 +27,15 @@ from worker.runner import JobContext, JobOutcome
 from worker.twinpool import TwinPartials, TwinPool
 
 
+def pool_size(count: int, twin_peak_bytes: int | None, memory_budget_bytes: int) -> int:
+    """Processes for a twin set: one per core and twin, and no more than the job's memory
+    budget holds at the estimated peak of one twin (``stereotwin.budget``, computed at POST)."""
+    workers = max(1, min(count, os.cpu_count() or 1))
+    if twin_peak_bytes:
+        workers = min(workers, max(1, int(memory_budget_bytes // twin_peak_bytes)))
+    return workers
+
+
 def run(ctx: JobContext) -> JobOutcome:
     from stereotwin import pipeline
 
@@ -44,7 +53,7 @@ def run(ctx: JobContext) -> JobOutcome:
     partials = TwinPartials(ctx.job_dir / "twins")
     if kept := partials.indices():
         ctx.progress(0.0, f"resuming: {len(kept)} of {ts.count} twins were built by an earlier attempt", force=True)
-    workers = max(1, min(int(ts.count), os.cpu_count() or 1))
+    workers = pool_size(int(ts.count), ctx.params.get("twin_peak_bytes"), ctx.services.settings.job_memory_budget_bytes)
     pool = TwinPool(workers, ctx.should_stop, partials)
     try:
         with pipeline_callbacks(ctx, 0.0, 0.95) as callbacks:

@@ -22,6 +22,7 @@ def test_check_fails_without_schema_and_passes_after_migration(tmp_path):
     assert r.returncode == 1 and "schema: version 0" in r.stderr and "artefacts not writable" in r.stderr
     (tmp_path / "tmp").mkdir()
     (tmp_path / "artefacts").mkdir()
+    (tmp_path / "checkpoints").mkdir()
     migrate(Database(f"sqlite:///{tmp_path / 'stereotwin.db'}"))
     r = check(tmp_path)
     assert r.returncode == 0 and r.stdout.strip() == "ok"
@@ -32,5 +33,6 @@ def test_check_fails_below_the_free_space_floor(tmp_path):
     migrate(Database(f"sqlite:///{tmp_path / 'stereotwin.db'}"))
     (tmp_path / "tmp").mkdir()
     (tmp_path / "artefacts").mkdir()
+    (tmp_path / "checkpoints").mkdir()
     r = check(tmp_path, STEREOTWIN_MIN_FREE_DISK_BYTES=str(2**62))
     assert r.returncode == 1 and "free" in r.stderr

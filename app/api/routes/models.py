@@ -68,7 +68,7 @@ def _check_fit_budget(settings, params, extent_nm: float | None, r_sphere_nm: fl
 
     est = estimate()
     if within(settings, est):
-        return
+        return est.peak_bytes
     voxel = smallest_voxel_within(lambda v: within(settings, estimate(voxel_size_nm=v)))
     hulls = _largest_within(lambda n: within(settings, estimate(n_hulls=n)), params.n_calibration_hulls)
     steps = _largest_within(lambda n: within(settings, estimate(steps=n)), params.steps)
@@ -131,13 +131,17 @@ def get_model(conn: SessionDep, model_id: str):
     return _public(conn, crud.require_model(conn, model_id))
 
 
-def _check_twinset_budget(conn, settings, model, body: TwinSetCreate) -> None:
-    """422 when the twin set exceeds the job budgets (the fit's particles give the size)."""
+def _check_twinset_budget(conn, settings, model, body: TwinSetCreate) -> int | None:
+    """422 when the twin set exceeds the job budgets (the fit's particles give the size).
+
+    Returns the estimated peak bytes of one twin's process (None without an estimate): the
+    worker sizes its pool so that its processes together stay within the memory budget.
+    """
     fit_job = crud.job_row(conn, model.job_id)
     extent_nm = particle_extent_nm(conn, (fit_job.params or {}).get("lowres_particles") or {})
     packing = dict(model.packing or {})
     if extent_nm is None or not packing.get("r_sphere_nm") or packing.get("delta_nm") is None:
-        return  # a record without the fit's particles or packing: nothing to estimate from
+        return None  # a record without the fit's particles or packing: nothing to estimate from
     scenario = body.scenario.model_dump(exclude_none=True) if body.scenario is not None else {}
     knobs = {k: scenario.get(k, packing.get(k)) for k in ("r_sphere_nm", "delta_nm", "n_scale")}
     knobs.update({k: packing[k] for k in ("max_iterations", "stop_on_stall") if k in packing})
@@ -176,8 +180,9 @@ def create_twinset(services: ServicesDep, model_id: str, body: TwinSetCreate, re
             raise Problem(422, "voxels_too_coarse",
                           f"spheres of r_sphere_nm = {r_sphere_nm:.3g} nm span less than two voxels of "
                           f"{body.voxel_size_nm} nm; use voxel_size_nm <= {r_sphere_nm / 2:.3g}")
-        _check_twinset_budget(conn, services.settings, model, body)
-        job_id = services.queue.enqueue(conn, TWINSET_JOB, {"twinset_id": ts_id}, resource_type="twinset", resource_id=ts_id)
+        twin_peak_bytes = _check_twinset_budget(conn, services.settings, model, body)
+        job_id = services.queue.enqueue(conn, TWINSET_JOB, {"twinset_id": ts_id, "twin_peak_bytes": twin_peak_bytes},
+                                        resource_type="twinset", resource_id=ts_id)
         conn.execute(twinsets.insert().values(
             id=ts_id, model_id=model_id, count=body.count, seed=body.seed, voxel_size_nm=body.voxel_size_nm,
             scenario=scenario, job_id=job_id, created_at=crud.now(),
