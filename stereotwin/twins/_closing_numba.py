@@ -29,7 +29,7 @@ from numba import njit
 BIG = 1 << 28
 
 
-@njit(cache=True)  # no nogil: see 'Threads' in docs/twins.md
+@njit(cache=True, nogil=True)
 def paint_dilated_balls(centres, radius_vox, widths, out):
     """Paint ``U_i (B_i + D)`` into ``out`` (bool, (nz, ny, nx)), clipped to the grid.
 
@@ -88,7 +88,7 @@ def paint_dilated_balls(centres, radius_vox, widths, out):
                     out[z, y, x] = True
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _plane_g2(mask, z, invert, black_border, cap, q, g1, g2, ext):
     """Capped squared distance to the background within plane ``z`` (x, then y).
 
@@ -150,7 +150,7 @@ def _plane_g2(mask, z, invert, black_border, cap, q, g1, g2, ext):
                     row[x] = v
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def far_from_background(mask, k, q, invert, black_border, ring, out):
     """``out = fg & (EDT^2(fg) > k)`` with ``fg = (mask != invert)``, ``k >= 0``, ``q = isqrt(k)``.
 
