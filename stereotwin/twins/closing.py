@@ -73,6 +73,7 @@ import math
 import numpy as np
 
 from stereotwin.errors import ParameterError
+from stereotwin.twins._jit import KERNEL_LOCK
 
 try:
     import edt as _edt
@@ -247,7 +248,8 @@ def far_voxels(mask: np.ndarray, k: int, *, invert: bool = False, black_border: 
         return out
     q = math.isqrt(k)
     ring = np.empty((2 * q + 1,) + m.shape[1:], dtype=np.uint16)
-    _nb.far_from_background(m, int(k), q, bool(invert), bool(black_border), ring, out)
+    with KERNEL_LOCK:
+        _nb.far_from_background(m, int(k), q, bool(invert), bool(black_border), ring, out)
     return out
 
 

@@ -34,6 +34,7 @@ import math
 import numpy as np
 
 from stereotwin.errors import ParameterError
+from stereotwin.twins._jit import KERNEL_LOCK
 
 try:
     from stereotwin.twins import _closing_numba as _nb
@@ -169,5 +170,6 @@ def dilate_balls(centres_vox: np.ndarray, radius_vox: float, k_sq: int, shape, *
     if engine == "numpy" or _nb is None:
         return _paint_numpy(c, float(radius_vox), k_sq, shape)
     out = np.zeros(shape, dtype=bool)
-    _nb.paint_dilated_balls(c, float(radius_vox), digital_ball_widths(k_sq), out)
+    with KERNEL_LOCK:
+        _nb.paint_dilated_balls(c, float(radius_vox), digital_ball_widths(k_sq), out)
     return out

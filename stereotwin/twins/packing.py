@@ -87,6 +87,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from stereotwin.errors import ParameterError
+from stereotwin.twins._jit import KERNEL_LOCK
 from stereotwin.twins.voxels import as_radius_table, offset_radius_table, voxelize_hull
 
 try:  # the fast, multi-threaded EDT (float32)
@@ -530,9 +531,10 @@ def _jacobi_numba(P, geo, r, max_it, stop_on_stall, window, tol, threads=1):
     stopped = "max_iterations"
     try:
         while it < max_it:
-            done, converged, g, b = kern.run_jacobi(
-                P, flat, geo.dist_flat, geo.strides, geo.hi_f, geo.star, feature, r, it,
-                min(chunk, max_it - it), moved_hist, overlap_hist, threaded)
+            with KERNEL_LOCK:
+                done, converged, g, b = kern.run_jacobi(
+                    P, flat, geo.dist_flat, geo.strides, geo.hi_f, geo.star, feature, r, it,
+                    min(chunk, max_it - it), moved_hist, overlap_hist, threaded)
             it += done
             guard += g
             builds += b

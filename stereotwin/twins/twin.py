@@ -184,6 +184,7 @@ def build_twin(
     cavities = np.zeros(0, dtype=np.int64)
     if fill_cavities:
         t0 = time.perf_counter()
+        closed = np.ascontiguousarray(closed)  # so that reshape(-1) below is a view, never a copy
         cavities, n_cav = cavity_voxels(closed)
         closed.reshape(-1)[cavities] = True  # in place: the twin is held once
         t["fill_cavities"] = time.perf_counter() - t0
